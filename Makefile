@@ -1,0 +1,44 @@
+# The two commands of the README:  make demo  (the emulated rig, end to end)  and  make test.
+# Each creates .venv and installs what it needs on first use.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.egoguide-installed
+
+.PHONY: demo test lint typecheck pytest bench fuzz clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	@# torch first, pinned: a bare torch requirement would pull a multi-GB CUDA build.
+	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q torch==2.13.0
+	@# systemd-python needs libsystemd-dev + pkg-config; without them the notify-socket fallback is used.
+	$(PY) -m pip install -q -e '.[all]' || { \
+	  echo "note: installing without the systemd extra (needs libsystemd-dev, pkg-config)"; \
+	  $(PY) -m pip install -q -e '.[edge,workstation,dev]'; }
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/egoguide demo
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check protocol hw edge workstation cli tests benchmarks
+
+typecheck: $(STAMP)
+	$(VENV)/bin/mypy protocol
+
+pytest: $(STAMP)
+	@# pytest's exit code 5 means no test was collected: a broken suite, never a pass.
+	scripts/netns $(PY) -m pytest -q $(PYTEST_ARGS); rc=$$?; \
+	  if [ $$rc = 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; exit $$rc
+
+test: lint typecheck pytest
+
+bench: $(STAMP)
+	for b in benchmarks/*.py; do scripts/netns $(PY) $$b || exit 1; done
+
+fuzz: $(STAMP)
+	$(VENV)/bin/egoguide fuzz --seconds 60
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,80 @@
+"""The ``egoguide`` command. Subcommands live next to the code they drive and are imported lazily,
+so ``egoguide edge run`` on a Pi never imports torch and a missing extra gives a clear message."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+# name -> (module that defines ``register(subparsers)``, one-line help). Each module adds its own
+# parser(s) and sets ``func`` on them. Order here is the order in ``--help``.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "version": ("egoguide.cli.basic", "print the package and protocol versions"),
+    "protocol": ("egoguide.cli.basic", "decode and pretty-print a message; print the spec version"),
+    "fuzz": ("egoguide.protocol.fuzz", "fuzz every decoder (coverage-guided with atheris where installed)"),
+}
+
+
+class _LazyGroup:
+    """Registers each module once even when it provides several subcommands."""
+
+    def __init__(self, sub: argparse._SubParsersAction) -> None:
+        self.sub = sub
+        self.done: set[str] = set()
+        self.failed: dict[str, str] = {}
+
+    def load(self, name: str, module: str, help_: str) -> None:
+        if module in self.done:
+            return
+        try:
+            mod = importlib.import_module(module)
+        except ImportError as e:  # an extra is not installed: keep the command visible, explain on use
+            self.failed[name] = f"{e}"
+            p = self.sub.add_parser(name, help=f"{help_} [unavailable: {e.name or e}]")
+            p.set_defaults(func=lambda a, _n=name, _e=e: _unavailable(_n, _e))
+            return
+        mod.register(self.sub)
+        self.done.add(module)
+
+
+def _unavailable(name: str, e: ImportError) -> int:
+    print(f"egoguide {name}: needs a package that is not installed ({e}).\n"
+          f"Install the matching extra, e.g. pip install 'egoguide[workstation]' or 'egoguide[edge]'.",
+          file=sys.stderr)
+    return 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="egoguide",
+        description="EgoGuide: robot-free demonstration collection with egocentric guidance, and GERP.",
+        epilog="Run 'egoguide COMMAND --help' for the options of one command.",
+    )
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    group = _LazyGroup(sub)
+    for name, (module, help_) in COMMANDS.items():
+        group.load(name, module, help_)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0 if args.command is None else 2
+    from egoguide.cli.logs import setup_logging
+
+    setup_logging(args.verbose)
+    try:
+        rc = args.func(args)
+    except KeyboardInterrupt:
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
