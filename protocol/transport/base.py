@@ -44,6 +44,7 @@ class Received:
     recv_t_ns: int
     channel: str = ""  # LCM channel, or "" for UDP
     addr: tuple[str, int] | None = None  # UDP peer
+    kernel_t_ns: int | None = None  # kernel receive stamp (SO_TIMESTAMPNS, CLOCK_REALTIME), UDP only
 
     @property
     def msg(self) -> Any:
