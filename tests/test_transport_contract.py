@@ -10,7 +10,6 @@ import time
 import cv2
 import numpy as np
 import pytest
-
 from egoguide.protocol import (
     MESSAGE_TYPES,
     DeviceInfo,
