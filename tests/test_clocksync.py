@@ -84,7 +84,7 @@ def test_uncertainty_bounds_the_error():
     inside = [abs(e) <= u for _, e, u in drive(est, peer, 5e11, 30, 10)]
     assert len(inside) > 250
     assert np.mean(inside) > 0.98
-    assert 1e6 < est.uncertainty_ns < 10e6  # ~ half the minimum RTT (4 ms) plus the fit residual
+    assert 1e6 < est.uncertainty_at(int(5e11 + 30e9)) < 10e6  # ~ half the minimum RTT (4 ms) plus the fit residual
 
 
 def test_mapping_both_ways_is_consistent():

@@ -167,7 +167,7 @@ class LcmTransport(Transport):
     # -- send ---------------------------------------------------------------------------------------
     def send(self, msg: Any, *, channel: str | None = None, addr: tuple[str, int] | None = None) -> int:
         """Publish ``msg`` on its type's channel (or ``channel``). ``addr`` is meaningless here."""
-        ch = channel or self.channel_of(msg)
+        ch = self.channel_of(msg) if channel is None else channel
         return self.send_encoded(self.encoder.encode(msg), ch)
 
     def send_encoded(self, data: bytes, channel: str) -> int:
@@ -203,18 +203,17 @@ class LcmTransport(Transport):
         try:
             ms = int(timeout_s * 1000)
             n = self._lc.handle_timeout(ms) if ms > 0 else self._lc.handle_timeout(0)
-            # Drain what is already there, bounded so a flood cannot pin this thread.
-            budget = self.queue_size
-            while n > 0 and budget > 0 and not self._queue_full():
+            # Drain everything LCM already holds (its queue is as deep as ours), so that a consumer
+            # that fell behind loses the oldest messages here, where it is counted, and then
+            # continues with the newest. Bounded, so a flood cannot pin this thread.
+            budget = 2 * self.queue_size
+            while n > 0 and budget > 0:
                 n = self._lc.handle_timeout(0)
                 budget -= 1
         except (RuntimeError, OSError) as e:
             raise TransportError(f"LCM handle failed: {e}") from None
         finally:
             hl.release()
-
-    def _queue_full(self) -> bool:
-        return len(self._queue) >= self.queue_size
 
     def _accept(self, channel: str, data: bytes, recv_t: int) -> Received | None:
         st = self.stats
