@@ -85,15 +85,10 @@ class Episode:
                 raise R.RecordError(f"{path}: empty file")
             mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
         try:
-            buf = memoryview(mm)
-            off = R.read_trailer(buf)
-            if off is None:
-                raise R.RecordError(f"{path}: not a finalised episode (no index trailer)")
-            rec = R.read_record(buf, off)
-            if rec.type != R.INDEX:
-                raise R.RecordError(f"{path}: trailer does not point at the index record")
-            meta, arrays = R.unpack_index(rec.payload)
-            del rec, buf
+            meta, arrays = R.read_index(mm)
+        except R.RecordError as e:
+            mm.close()
+            raise R.RecordError(f"{path}: {e}") from None
         except BaseException:
             mm.close()
             raise

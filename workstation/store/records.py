@@ -216,6 +216,25 @@ def read_trailer(buf: memoryview) -> int | None:
     return int(off)
 
 
+def read_index(mm: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Meta and arrays of a finalised file from an mmap (or bytes), through its trailer. Copies only
+    the index record, so no buffer export outlives the call."""
+    size = len(mm)
+    if size < len(MAGIC) + TRAILER.size or bytes(mm[: len(MAGIC)]) != MAGIC:
+        raise RecordError("not an episode file (bad magic)")
+    off, magic = TRAILER.unpack(bytes(mm[size - TRAILER.size:size]))
+    if magic != TRAILER_MAGIC or off + HEAD.size > size - TRAILER.size:
+        raise RecordError("not a finalised episode (no index trailer)")
+    head = bytes(mm[off:off + HEAD.size])
+    n = HEAD.unpack(head)[0]
+    if off + HEAD.size + n > size - TRAILER.size:
+        raise RecordError("index record overruns the file")
+    rec = read_record(memoryview(head + bytes(mm[off + HEAD.size:off + HEAD.size + n])), 0)
+    if rec.type != INDEX:
+        raise RecordError("the trailer does not point at the index record")
+    return unpack_index(rec.payload)
+
+
 def iter_frames(records: list[Record]) -> Iterator[FrameRecord]:
     for r in records:
         if r.type == FRAME:
@@ -237,7 +256,16 @@ def build_arrays(frames: list[FrameRecord]) -> tuple[dict[str, np.ndarray], dict
     """
     n0 = len(frames)
     order = sorted(range(n0), key=lambda i: (frames[i].t_ns, frames[i].index, i))
-    reordered = sum(1 for a, b in zip(order, order[1:], strict=False) if b < a)
+    late, newest = 0, None  # frames that arrived after one captured later than them
+    seen_arrival: set[tuple[int, int]] = set()
+    for f in frames:
+        k = (f.index, f.t_ns)
+        if k in seen_arrival:
+            continue
+        seen_arrival.add(k)
+        if newest is not None and f.t_ns < newest:
+            late += 1
+        newest = f.t_ns if newest is None else max(newest, f.t_ns)
     keep: list[FrameRecord] = []
     seen: set[tuple[int, int]] = set()
     for i in order:
@@ -261,4 +289,4 @@ def build_arrays(frames: list[FrameRecord]) -> tuple[dict[str, np.ndarray], dict
     a["head_len"] = np.fromiter((f.head_len for f in keep), np.uint32, n)
     a["wrist_wh"] = np.array([f.wrist_wh for f in keep], np.uint16).reshape(n, 2)
     a["head_wh"] = np.array([f.head_wh for f in keep], np.uint16).reshape(n, 2)
-    return a, {"frames_in_log": n0, "duplicates": n0 - n, "reordered": reordered}
+    return a, {"frames_in_log": n0, "duplicates": n0 - n, "reordered": late}

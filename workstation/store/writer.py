@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from egoguide.protocol import EdgeFrame, Missing
 
 from . import records as R

@@ -1,0 +1,215 @@
+"""The recorder state machine, fed in-process (no sockets): episodes, metadata, events, faults."""
+
+from __future__ import annotations
+
+import os
+import random
+import subprocess
+import uuid
+from dataclasses import replace
+
+import pytest
+
+from egoguide.protocol import Missing
+from egoguide.workstation.filters import FilterConfig
+from egoguide.workstation.recorder import Recorder, RecorderConfig, RigInfo
+from egoguide.workstation.store import Store, StoreConfig
+from egoguide.workstation.synthetic import FRAME_NS, Scene, SceneConfig
+
+CFG = StoreConfig(reserve_mb=0.25, min_free_mb=1)
+
+
+class Events:
+    def __init__(self):
+        self.items = []
+
+    def __call__(self, rig, ev):
+        self.items.append((rig, ev))
+
+    def kinds(self, rig=None):
+        return [e.event for r, e in self.items if rig is None or r == rig]
+
+
+def _run(rec, rig, frames, on, t0=0, step=FRAME_NS, epoch=None):
+    """Feed ``frames``; ``on(k)`` says whether frame k has the recording flag set."""
+    for k, f in enumerate(frames):
+        rec.feed(rig, replace(f, recording=on(k)), recv_t_ns=t0 + k * step, wall=1.7e9 + k * 0.05, epoch=epoch)
+
+
+def test_button_presses_make_episodes_with_metadata(tmp_path):
+    store, ev, accepted = Store(tmp_path, CFG), Events(), []
+    cfg = RecorderConfig(session="lab-0601", scene="table-1", operator="ana", rigs={"edge-02": RigInfo("table-2")})
+    rec = Recorder(store, cfg, on_event=ev, on_episode_accepted=[accepted.append], background=False)
+    frames = list(Scene(SceneConfig(task="pick cube")).frames(120))
+    _run(rec, "edge-01", frames, lambda k: 10 <= k < 60 or 80 <= k < 110)
+    assert rec.state("edge-01") == ("idle", "lab-0601-edge-01-0002")
+    assert ev.kinds() == ["started", "stopped", "accepted", "started", "stopped", "accepted"]
+    rows = store.catalog.episodes()
+    assert [(r.id, r.frames, r.task, r.scene, r.operator, r.status) for r in rows] == [
+        ("lab-0601-edge-01-0001", 50, "pick cube", "table-1", "ana", "accepted"),
+        ("lab-0601-edge-01-0002", 30, "pick cube", "table-1", "ana", "accepted"),
+    ]
+    with store.load_episode(rows[0].id) as ep:
+        assert list(ep.index) == list(range(10, 60))
+    # the memory hook gets the accepted episode downsampled to 2 Hz, full data stay at 20 Hz
+    assert [len(a) for a in accepted] == [5, 3] and list(accepted[0].frame_indices) == [0, 10, 20, 30, 40]
+    assert rows[0].memory_frames == 5
+    stopped = [e for _, e in ev.items if e.event == "stopped"][0]
+    assert stopped.frames == 50 and stopped.duration_s == pytest.approx(2.5)
+
+
+def test_partial_demonstration_flag_and_task_come_from_the_headset(tmp_path):
+    store = Store(tmp_path, CFG)
+    rec = Recorder(store, RecorderConfig(session="s"), background=False)
+    frames = list(Scene(SceneConfig(task="garlic storage", partial=True)).frames(40))
+    _run(rec, "edge-01", frames, lambda k: k < 30)
+    [row] = store.catalog.episodes()
+    assert row.partial and row.task == "garlic storage"
+    assert store.catalog.episodes(partial=True)[0].id == row.id
+
+
+def test_two_rigs_record_at_once_into_one_catalog(tmp_path):
+    store, ev = Store(tmp_path, CFG), Events()
+    rec = Recorder(store, RecorderConfig(session="s", rigs={"b": RigInfo(scene="kitchen", operator="bo")}),
+                   on_event=ev, background=True)
+    a = list(Scene(SceneConfig(task="pick cube", seed=1)).frames(50))
+    b = list(Scene(SceneConfig(task="sort peppers", seed=2)).frames(50, start_index=1000))
+    for k in range(50):  # interleaved arrival
+        rec.feed("a", replace(a[k], recording=5 <= k < 45), recv_t_ns=k * FRAME_NS)
+        rec.feed("b", replace(b[k], recording=k < 30), recv_t_ns=k * FRAME_NS + 1)
+    rec.close()
+    rows = {r.rig: r for r in store.catalog.episodes()}
+    assert rows["a"].frames == 40 and rows["a"].task == "pick cube"
+    assert rows["b"].frames == 30 and rows["b"].scene == "kitchen" and rows["b"].operator == "bo"
+    assert ev.kinds("a") == ["started", "stopped", "accepted"] and ev.kinds("b") == ["started", "stopped", "accepted"]
+
+
+def test_silent_edge_ends_the_episode_as_interrupted_and_keeps_it(tmp_path):
+    store, ev = Store(tmp_path, CFG), Events()
+    rec = Recorder(store, RecorderConfig(session="s", silence_timeout_s=1.0), on_event=ev, background=False)
+    _run(rec, "edge-01", list(Scene().frames(30)), lambda k: True)
+    last = 29 * FRAME_NS
+    rec.tick(now_ns=last + 900_000_000)
+    assert rec.state("edge-01")[0] == "recording"
+    rec.tick(now_ns=last + 1_100_000_000)
+    [row] = store.catalog.episodes()
+    assert row.interrupted and row.end_reason == "interrupted" and row.frames == 30 and row.status == "accepted"
+    assert ev.kinds() == ["started", "interrupted", "accepted"]
+    assert "no frame from the edge for 1.1 s" in [e for _, e in ev.items if e.event == "interrupted"][0].detail
+
+
+def test_edge_restart_mid_episode_ends_it(tmp_path):
+    store, ev = Store(tmp_path, CFG), Events()
+    rec = Recorder(store, RecorderConfig(session="s"), on_event=ev, background=False)
+    frames = list(Scene().frames(60))
+    _run(rec, "e", frames[:30], lambda k: True, epoch=111)
+    _run(rec, "e", [replace(f, index=f.index - 30) for f in frames[30:]], lambda k: True, t0=30 * FRAME_NS,
+         epoch=222)
+    rec.close()
+    rows = store.catalog.episodes()
+    assert [(r.end_reason, r.frames) for r in rows] == [("edge_restart", 30), ("shutdown", 30)]
+    assert all(r.interrupted for r in rows)
+
+
+def test_out_of_order_duplicated_and_late_frames(tmp_path):
+    store = Store(tmp_path, CFG)
+    rec = Recorder(store, RecorderConfig(session="s"), background=False)
+    frames = [replace(f, recording=True) for f in Scene().frames(40)]
+    arrival = list(frames)
+    rnd = random.Random(7)
+    for i in range(0, 38, 4):  # swap neighbours: out of order
+        arrival[i], arrival[i + 1] = arrival[i + 1], arrival[i]
+    arrival += [frames[5], frames[17]]  # duplicates
+    for k, f in enumerate(arrival):
+        rec.feed("e", f, recv_t_ns=k * FRAME_NS)
+    rec.feed("e", replace(frames[39], recording=False, index=40, t_ns=frames[39].t_ns + FRAME_NS))
+    late = frames[rnd.randrange(40)]
+    rec.feed("e", late)  # a late frame of the finished episode must not open a new one
+    assert rec.stats.duplicates == 2 and rec.stats.reordered == 10 and rec.stats.stale == 1
+    [row] = store.catalog.episodes()
+    with store.load_episode(row.id) as ep:
+        assert list(ep.index) == list(range(40))
+        assert [ep.wrist_jpeg(i) for i in range(40)] == [f.wrist_image.data for f in frames]
+
+
+def test_missing_modalities_and_undecodable_jpegs_are_recorded_then_rejected(tmp_path):
+    store, ev = Store(tmp_path, CFG), Events()
+    rec = Recorder(store, RecorderConfig(session="s"), on_event=ev, background=False)
+    sc = Scene(SceneConfig(drop={k: Missing.HEAD_IMAGE | Missing.HEAD_POSE for k in range(5, 25)},
+                           corrupt_jpeg_frames=set(range(30, 40))))
+    _run(rec, "e", list(sc.frames(50)), lambda k: k < 49)
+    [row] = store.catalog.episodes()
+    assert row.frames == 49 and row.status == "rejected"
+    assert set(row.reason_codes) == {"missing_head_image", "missing_head_pose", "missing_wrist_image"}
+    rej = [e for _, e in ev.items if e.event == "rejected"][0]
+    assert any(r.startswith("missing_wrist_image: ") and "10 undecodable" in r for r in rej.reasons)
+    with store.load_episode(row.id) as ep:  # rejected episodes stay on disk, marked
+        assert ep.accepted is False and ep.head_jpeg(6) is None and ep.wrist_image(31) is None
+
+
+def test_filter_thresholds_come_from_the_config(tmp_path):
+    store = Store(tmp_path, CFG)
+    rec = Recorder(store, RecorderConfig(session="s"), FilterConfig(min_frames=100), background=False)
+    _run(rec, "e", list(Scene().frames(60)), lambda k: k < 59)
+    assert store.catalog.episodes()[0].reason_codes == ["too_short"]
+
+
+def test_hook_failure_does_not_lose_the_episode(tmp_path):
+    store = Store(tmp_path, CFG)
+
+    def broken(ep):
+        raise RuntimeError("memory is broken")
+
+    rec = Recorder(store, RecorderConfig(session="s"), on_episode_accepted=[broken], background=False)
+    _run(rec, "e", list(Scene().frames(30)), lambda k: k < 29)
+    assert store.catalog.episodes()[0].status == "accepted" and rec.stats.errors == 1
+
+
+@pytest.fixture
+def small_fs(tmp_path):
+    """A real 3 MiB filesystem (tmpfs), so the disk really fills."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a size-limited tmpfs needs root (CI and this machine run as root)")
+    mnt = tmp_path / f"small-{uuid.uuid4().hex[:6]}"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount tmpfs here: {r.stderr.strip()}")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+def test_full_disk_stops_recording_cleanly_and_corrupts_nothing(small_fs):
+    store, ev = Store(small_fs / "store", StoreConfig(reserve_mb=0.25, min_free_mb=0.3)), Events()
+    rec = Recorder(store, RecorderConfig(session="s"), FilterConfig(min_frames=5, min_duration_s=0.2),
+                   on_event=ev, background=False)
+    big = Scene(SceneConfig(width=320, height=240))  # ~30 kB per frame: the disk fills within ~90 frames
+    frames = list(big.frames(300))
+    _run(rec, "e", frames[:20], lambda k: True)  # a first episode, finished normally
+    _run(rec, "e", frames[20:22], lambda k: False, t0=20 * FRAME_NS)
+    _run(rec, "e", frames[22:], lambda k: True, t0=22 * FRAME_NS)
+    assert store.status.disk_full
+    rows = store.catalog.episodes()
+    assert [r.end_reason for r in rows] == ["stopped", "disk_full"]
+    full = rows[1]
+    assert full.interrupted and 10 < full.frames < 278 and full.status in ("accepted", "rejected")
+    for r in rows:
+        ok, why = store.verify(r.id)
+        assert ok, why
+    with store.load_episode(full.id) as ep:  # every frame that was stored is whole
+        assert [ep.wrist_jpeg(i) for i in range(len(ep))] == [f.wrist_image.data for f in frames[22:22 + len(ep)]]
+    kinds = ev.kinds()
+    assert kinds[:3] == ["started", "stopped", "accepted"] and kinds[3:5] == ["started", "interrupted"]
+    assert "disk full" in [e for _, e in ev.items if e.event == "interrupted"][0].detail
+    assert not list((small_fs / "store" / "recording").iterdir())
+    # a new press of the button is refused with a clear event, not a crash
+    n = len(ev.items)
+    rec.feed("e", replace(frames[0], recording=False, t_ns=frames[-1].t_ns + FRAME_NS, index=9999))
+    rec.feed("e", replace(frames[0], recording=True, t_ns=frames[-1].t_ns + 2 * FRAME_NS, index=10000))
+    assert [e.event for _, e in ev.items[n:]] == ["interrupted"] and "not recording" in ev.items[-1][1].detail
+    assert rec.state("e")[0] != "recording"
+    store.close()
+    again = Store(small_fs / "store", StoreConfig(reserve_mb=0.25, min_free_mb=0.3))
+    assert again.status.recovered == [] and again.catalog.count() == 2
