@@ -102,7 +102,7 @@ def test_killed_writer_is_recovered_at_start_up(tmp_path):
 def test_truncated_last_record_is_dropped_and_reported(tmp_path):
     store = Store(tmp_path, CFG)
     w = _record(store, Scene().frames(10), finalize=False)
-    path, eid = w.path, w.meta["id"]
+    path = w.path
     os.close(w.fd)
     with open(path, "r+b") as fh:  # the kernel had only half of the 10th frame
         fh.truncate(os.path.getsize(path) - 500)
