@@ -14,6 +14,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "version": ("egoguide.cli.basic", "print the package and protocol versions"),
     "protocol": ("egoguide.cli.basic", "decode and pretty-print a message; print the spec version"),
     "fuzz": ("egoguide.protocol.fuzz", "fuzz every decoder (coverage-guided with atheris where installed)"),
+    "robot-bridge": ("egoguide.workstation.deploy.bridge", "the robot bridge: safety limits, watchdog, auth"),
 }
 
 

@@ -8,6 +8,9 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from egoguide.hw.geometry import quat_to_matrix
 from egoguide.hw.robot.convert import (
     as_pose,
@@ -21,8 +24,6 @@ from egoguide.hw.robot.convert import (
     xyzw_to_wxyz,
 )
 from egoguide.protocol.types import Pose
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 
 def rodrigues(rv: np.ndarray) -> np.ndarray:

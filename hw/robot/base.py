@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
+
 from egoguide.hw.geometry import pose_to_matrix
 from egoguide.protocol.types import Pose
 

@@ -18,6 +18,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+
 from egoguide.hw.geometry import matrix_to_pose, pose_to_matrix, quat_normalize
 from egoguide.protocol.types import Pose
 

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
 from egoguide.hw.geometry import quat_angle, quat_normalize, slerp
 from egoguide.protocol.types import Pose
 
