@@ -30,7 +30,6 @@ from egoguide.workstation.deploy.bridge import BridgeConfig, BridgeConfigError, 
 from egoguide.workstation.deploy.safety import SafetyLimits
 
 KEY = bytes(range(32))
-DOWN = (1.0, 0.0, 0.0, 0.0)
 MS = 1_000_000
 
 
@@ -51,6 +50,7 @@ class Rig:
         self.seq = 0
         self._stop = False
         self.bridge.start()
+        self.q = self.robot.get_state().tcp_pose.orientation  # keep the tool's orientation in targets
         self.thread = threading.Thread(target=self.bridge.run, kwargs={"should_stop": lambda: self._stop},
                                        daemon=True)
         self.thread.start()
@@ -69,7 +69,7 @@ class Rig:
 
     def track(self, positions, dt_s=0.1, g=0.05, runner=None, deadline_s=0.3, start_s=0.1):
         now = time.monotonic_ns()
-        tg = [RobotTarget(now + int((start_s + i * dt_s) * 1e9), Pose(tuple(p), DOWN), g)
+        tg = [RobotTarget(now + int((start_s + i * dt_s) * 1e9), Pose(tuple(p), self.q), g)
               for i, p in enumerate(positions)]
         cmd = self.command(tg, deadline_s=deadline_s, now=now)
         (runner or self.runner()).send(cmd)
@@ -114,9 +114,6 @@ def rig():
     for r in made:
         r.close()
 
-
-def home():
-    return np.array(SimRobot().config.home_position)
 
 
 def stream(r: Rig, n: int, step=(0.005, 0.0, 0.0), period_s=0.1, horizon=4):
@@ -187,7 +184,7 @@ def test_replayed_command_moves_nothing(rig, key):
     r = rig(key=key)
     p0 = r.pos()
     rt = r.runner()
-    away = r.command([RobotTarget(time.monotonic_ns() + 100 * MS, Pose(tuple(p0 + [0.02, 0, 0]), DOWN), 0.05)],
+    away = r.command([RobotTarget(time.monotonic_ns() + 100 * MS, Pose(tuple(p0 + [0.02, 0, 0]), r.q), 0.05)],
                      deadline_s=2.0)
     data = rt.encoder.encode(away)
     rt.send_encoded(data, channels.ROBOT_COMMAND)
@@ -208,7 +205,7 @@ def test_stale_and_insane_commands_move_nothing(rig):
     r = rig()
     p0 = r.pos()
     now = time.monotonic_ns()
-    t = RobotTarget(now + 100 * MS, Pose(tuple(p0 + [0.02, 0, 0]), DOWN), 0.05)
+    t = RobotTarget(now + 100 * MS, Pose(tuple(p0 + [0.02, 0, 0]), r.q), 0.05)
     r.send(RobotCommand(1, [t], now - 1))  # deadline already passed
     r.send(RobotCommand(2, [t], now + 10**10))  # deadline 10 s ahead would defeat the watchdog
     r.send(RobotCommand(3, [t, RobotTarget(now + 50 * MS, t.pose, 0.05)], now + 300 * MS))  # time goes back
@@ -225,8 +222,8 @@ def test_out_of_order_command_is_not_applied(rig):
     p0 = r.pos()
     rt = r.runner()
     now = time.monotonic_ns()
-    older = RobotCommand(1, [RobotTarget(now + 100 * MS, Pose(tuple(p0 + [0.02, 0, 0]), DOWN), 0.05)], now + 10**9)
-    newer = RobotCommand(2, [RobotTarget(now + 100 * MS, Pose(tuple(p0 + [0, 0.02, 0]), DOWN), 0.05)], now + 10**9)
+    older = RobotCommand(1, [RobotTarget(now + 100 * MS, Pose(tuple(p0 + [0.02, 0, 0]), r.q), 0.05)], now + 10**9)
+    newer = RobotCommand(2, [RobotTarget(now + 100 * MS, Pose(tuple(p0 + [0, 0.02, 0]), r.q), 0.05)], now + 10**9)
     d_old, d_new = rt.encoder.encode(older), rt.encoder.encode(newer)
     rt.send_encoded(d_new, channels.ROBOT_COMMAND)  # reordered on the wire: the newer arrives first
     rt.send_encoded(d_old, channels.ROBOT_COMMAND)

@@ -480,3 +480,33 @@ def test_ur_with_robotiq_gripper_over_its_socket():
             while abs(r.get_state().gripper_width_m - 0.0425) > 0.001:
                 assert time.monotonic() < end, "the gripper never got there"
                 time.sleep(0.03)
+
+
+# --- sim: the world's arm and its cameras ----------------------------------------------------------
+def test_sim_drives_the_world_arm_and_renders_its_fixed_egocentric_camera():
+    with SimRobot({"task": "pick_cube", "seed": 3, "camera_size": 64}) as r:
+        obs = r.get_observation()
+        assert obs["ego_image"].shape == (64, 64, 3) and obs["ego_image"].dtype == np.uint8
+        assert obs["wrist_image"].shape == (64, 64, 3)
+        ego_pose = obs["ego_pose"]
+        assert np.allclose(ego_pose, r.world.T_world_ego) and ego_pose[2, 3] > 0.5  # ~70 cm above the table
+        s0 = r.get_state()
+        assert np.allclose(s0.tcp_matrix, r.world.tool)
+        p = np.add(s0.tcp_pose.position, [0.15, 0.1, -0.1])
+        r.send_target(Pose(tuple(p), s0.tcp_pose.orientation), 0.02)
+        _wait_close(r, p)
+        obs2 = r.get_observation()
+        assert np.allclose(obs2["ego_pose"], ego_pose)  # fixed camera
+        assert np.abs(obs2["ego_image"].astype(int) - obs["ego_image"].astype(int)).sum() > 0  # the arm moved in view
+        assert np.allclose(r.world.tool[:3, 3], p, atol=1e-3) and r.world.width == pytest.approx(0.02, abs=1e-3)
+        layout = dict(r.world.layout)
+        r.reset_world(4)
+        assert r.world.layout != layout
+        assert np.allclose(r.get_state().tcp_matrix, s0.tcp_matrix, atol=1e-9)  # back at home
+
+
+def test_sim_config_checks_task_and_cameras():
+    with pytest.raises(RobotConfigError, match="task must be one of"):
+        make_config("sim", {"task": "juggle"})
+    with pytest.raises(RobotConfigError, match="unknown camera"):
+        make_config("sim", {"cameras": ["thermal"]})

@@ -1,10 +1,13 @@
-"""The simulated robot: a kinematic arm that tracks setpoints with a first-order lag under velocity
-limits, and a gripper that moves at a bounded speed.
+"""The simulated robot: the simulated world's arm and gripper (``hw.sim.World`` in robot mode), with
+its fixed egocentric camera and the wrist camera.
 
 It stands in for a physical arm behind the same ``Robot`` interface, so the bridge, its safety
-limits and watchdog run exactly the code paths they run on a Flexiv or UR arm. Time advances with
-the bridge clock: every call integrates the motion since the previous one (in steps of at most
+limits and watchdog run exactly the code paths they run on a Flexiv or UR arm. The world's arm is
+kinematic: it follows the latest setpoint under linear and angular velocity limits. Time advances
+with the bridge clock: every call integrates the world since the previous one (in steps of at most
 ``max_step_s``), so the arm moves in real time whether it is polled at 10 Hz or 1 kHz.
+
+The robot base frame is the world (table) frame: z up, the table top at z = 0.
 """
 
 from __future__ import annotations
@@ -18,86 +21,55 @@ from typing import Any
 
 import numpy as np
 
-from egoguide.hw.geometry import quat_angle, quat_normalize, slerp
+from egoguide.hw.geometry import matrix_to_pose, pose_to_matrix
 from egoguide.protocol.types import Pose
 
 from .base import ArmState, Robot, RobotConfig, RobotConfigError, check_range
 
+CAMERAS = ("ego", "wrist", "head")
+
 
 @dataclass(frozen=True)
 class SimConfig(RobotConfig):
-    home_position: tuple[float, float, float] = (0.45, 0.0, 0.25)
-    home_orientation: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)  # xyzw: tool pointing down
-    home_gripper_m: float = 0.08
-    tau_s: float = 0.03  # first-order tracking time constant
-    max_speed_m_s: float = 1.0  # the arm's own limits (the bridge's safety limits are tighter)
-    max_speed_rad_s: float = 3.0
-    gripper_speed_m_s: float = 0.2
-    max_step_s: float = 0.002  # integration step
+    task: str = "pick_cube"  # a task of hw.sim.tasks (pick_cube, sort, occluded)
+    seed: int = 0  # the layout drawn at connect (reset_world draws others)
+    ego_setting: int = 1  # which fixed egocentric camera placement (hw.sim.world.EGO_SETTINGS)
+    home_position: tuple[float, ...] = ()  # empty: the world's robot home
+    home_orientation: tuple[float, ...] = ()  # unit quaternion xyzw; empty: the world's
+    home_gripper_m: float = -1.0  # < 0: the world's
+    max_speed_m_s: float = 0.5  # the arm's own limits (the bridge's safety limits are tighter)
+    max_speed_rad_s: float = 2.0
+    gripper_speed_m_s: float = 0.1
+    max_step_s: float = 0.01  # world integration step
+    camera_size: int = 96  # pixels (square) for get_observation's images
+    cameras: tuple[str, ...] = ("ego", "wrist")
+    gripper_max_m: float = 0.085
 
     def validate(self) -> None:
         super().validate()
-        check_range("tau_s", self.tau_s, 1e-4, 2.0, "s")
+        from egoguide.hw.sim import TASKS
+        from egoguide.hw.sim.world import EGO_SETTINGS
+
+        if self.task not in TASKS:
+            raise RobotConfigError(f"[robot.sim] task must be one of {', '.join(TASKS)}, not {self.task!r}")
+        if self.ego_setting not in EGO_SETTINGS:
+            raise RobotConfigError(f"[robot.sim] ego_setting must be one of {sorted(EGO_SETTINGS)}")
         check_range("max_speed_m_s", self.max_speed_m_s, 1e-3, 10.0, "m/s")
         check_range("max_speed_rad_s", self.max_speed_rad_s, 1e-3, 30.0, "rad/s")
         check_range("gripper_speed_m_s", self.gripper_speed_m_s, 1e-3, 5.0, "m/s")
-        check_range("max_step_s", self.max_step_s, 1e-5, 0.05, "s")
-        check_range("home_gripper_m", self.home_gripper_m, self.gripper_min_m, self.gripper_max_m, "m")
-        n = math.sqrt(sum(x * x for x in self.home_orientation))
-        if abs(n - 1.0) > 1e-3:
-            raise RobotConfigError(f"home_orientation must be a unit quaternion (x, y, z, w); its norm is {n:.4f}")
-
-
-class KinematicArm:
-    """Tool pose and gripper width following a target; thread-safe; integrates on demand."""
-
-    def __init__(self, cfg: SimConfig, t_ns: int) -> None:
-        self.cfg = cfg
-        self.p = np.array(cfg.home_position, dtype=float)
-        self.q = quat_normalize(np.array(cfg.home_orientation, dtype=float))
-        self.g = float(cfg.home_gripper_m)
-        self.p_t, self.q_t, self.g_t = self.p.copy(), self.q.copy(), self.g
-        self.t_ns = t_ns
-        self.moving = False
-        self.lock = threading.Lock()
-
-    def advance(self, now_ns: int) -> None:
-        cfg = self.cfg
-        total = (now_ns - self.t_ns) / 1e9
-        if total <= 0:
-            return
-        self.t_ns = now_ns
-        total = min(total, 5.0)  # a long pause (debugger, suspend) must not integrate for ages
-        n = max(1, math.ceil(total / cfg.max_step_s))
-        dt = total / n
-        moved = False
-        for _ in range(n):
-            d = self.p_t - self.p
-            dist = float(np.linalg.norm(d))
-            if dist > 1e-9:
-                step = min(dist, dist / cfg.tau_s * dt, cfg.max_speed_m_s * dt)
-                self.p = self.p + d / dist * step
-                moved = True
-            ang = float(quat_angle(self.q, self.q_t))
-            if ang > 1e-9:
-                step = min(ang, ang / cfg.tau_s * dt, cfg.max_speed_rad_s * dt)
-                self.q = slerp(self.q, self.q_t, step / ang)
-                moved = True
-            dg = self.g_t - self.g
-            if abs(dg) > 1e-9:
-                self.g += math.copysign(min(abs(dg), cfg.gripper_speed_m_s * dt), dg)
-                moved = True
-            if not moved:
-                break
-        self.moving = moved
-
-    def set_target(self, p: np.ndarray, q: np.ndarray, g: float) -> None:
-        self.p_t, self.q_t, self.g_t = np.asarray(p, float), quat_normalize(np.asarray(q, float)), float(g)
-
-    def halt(self) -> None:
-        """Stop dead (a kinematic arm has no deceleration phase) and keep the gripper where it is."""
-        self.p_t, self.q_t, self.g_t = self.p.copy(), self.q.copy(), self.g
-        self.moving = False
+        check_range("max_step_s", self.max_step_s, 1e-4, 0.1, "s")
+        check_range("camera_size", self.camera_size, 8, 1024, "px")
+        if self.home_position and len(self.home_position) != 3:
+            raise RobotConfigError("home_position must be [x, y, z] or empty")
+        if self.home_orientation:
+            n = math.sqrt(sum(x * x for x in self.home_orientation))
+            if len(self.home_orientation) != 4 or abs(n - 1.0) > 1e-3:
+                raise RobotConfigError("home_orientation must be a unit quaternion [x, y, z, w] or empty")
+        if self.home_gripper_m >= 0:
+            check_range("home_gripper_m", self.home_gripper_m, self.gripper_min_m, self.gripper_max_m, "m")
+        bad = [c for c in self.cameras if c not in CAMERAS]
+        if bad:
+            raise RobotConfigError(f"[robot.sim] unknown camera(s) {bad}; cameras: {', '.join(CAMERAS)}")
 
 
 class SimRobot(Robot):
@@ -108,53 +80,105 @@ class SimRobot(Robot):
     def __init__(self, config: SimConfig | Mapping[str, Any] | None = None,
                  clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
         super().__init__(config, clock_ns)
-        self.arm: KinematicArm | None = None
+        self.world: Any = None  # hw.sim.World, once connected
+        self.lock = threading.RLock()
         self.stopped = False
         self.setpoints = 0  # setpoints received since connect
+        self._target: np.ndarray | None = None  # 4×4 the arm is heading for
+        self._width = 0.0
+        self._t_ns = 0
+        self._moving = False
 
+    # --- the world --------------------------------------------------------------------------------
     def _connect(self) -> None:
-        self.arm = KinematicArm(self.config, self.clock_ns())  # type: ignore[arg-type]
+        from egoguide.hw.sim import World, WorldConfig
+
+        c: SimConfig = self.config  # type: ignore[assignment]
+        wc = WorldConfig(ego_setting=c.ego_setting, robot_max_linear=c.max_speed_m_s,
+                         robot_max_angular=c.max_speed_rad_s, gripper_speed_robot=c.gripper_speed_m_s)
+        self.world = World(c.task, seed=c.seed, mode="robot", config=wc)
+        self.reset_world(c.seed)
         self.stopped = False
         self.setpoints = 0
 
-    def _disconnect(self) -> None:
-        self.arm = None
+    def reset_world(self, seed: int | None = None, **kwargs: Any) -> Any:
+        """A new episode of the world (a fresh layout for ``seed``), the arm at home, holding still.
+        ``kwargs`` go to ``World.reset`` (layout, start_stage...). Returns the ``WorldState``."""
+        c: SimConfig = self.config  # type: ignore[assignment]
+        with self.lock:
+            home = kwargs.pop("tool_pose", None)
+            if home is None and (c.home_position or c.home_orientation):
+                st0 = self.world.reset(seed)
+                p = c.home_position or tuple(st0.tool_pose[:3, 3])
+                q = c.home_orientation or matrix_to_pose(st0.tool_pose).orientation
+                home = pose_to_matrix(Pose(tuple(p), tuple(q)))  # type: ignore[arg-type]
+            if "gripper_width" not in kwargs and c.home_gripper_m >= 0:
+                kwargs["gripper_width"] = c.home_gripper_m
+            st = self.world.reset(seed, tool_pose=home, **kwargs)
+            self._target = st.tool_pose.copy()
+            self._width = float(st.gripper_width)
+            self._t_ns = self.clock_ns()
+            self._moving = False
+            return st
 
+    def _disconnect(self) -> None:
+        self.world = None
+
+    def _advance(self, now: int) -> None:
+        """Integrate the world up to ``now`` towards the current setpoint."""
+        total = (now - self._t_ns) / 1e9
+        if total <= 0 or self._target is None:
+            return
+        self._t_ns = now
+        total = min(total, 1.0)  # a long pause (debugger, suspend) must not integrate for ages
+        n = max(1, math.ceil(total / self.config.max_step_s))  # type: ignore[attr-defined]
+        dt = total / n
+        before = self.world.tool.copy(), self.world.width
+        for _ in range(n):
+            self.world.step(self._target, self._width, dt)
+        self._moving = not (np.allclose(before[0], self.world.tool, atol=1e-9)
+                            and abs(before[1] - self.world.width) < 1e-9)
+
+    # --- the Robot interface ----------------------------------------------------------------------
     def _get_state(self) -> ArmState:
-        arm = self.arm
-        assert arm is not None
-        with arm.lock:
+        with self.lock:
             now = self.clock_ns()
-            arm.advance(now)
-            q = arm.q
-            return ArmState(
-                t_ns=now,
-                tcp_pose=Pose(tuple(float(x) for x in arm.p),  # type: ignore[arg-type]
-                              tuple(float(x) for x in q)),  # type: ignore[arg-type]
-                gripper_width_m=arm.g,
-                joints=(),
-                moving=arm.moving,
-                faults=(),
-            )
+            self._advance(now)
+            w = self.world
+            return ArmState(t_ns=now, tcp_pose=matrix_to_pose(w.tool), gripper_width_m=float(w.width),
+                            joints=(), moving=self._moving, faults=())
 
     def _send_target(self, pose: Pose, gripper_width_m: float, t_ns: int) -> None:
-        arm = self.arm
-        assert arm is not None
-        cfg: SimConfig = self.config  # type: ignore[assignment]
-        g = min(max(gripper_width_m, cfg.gripper_min_m), cfg.gripper_max_m)  # the fingers' end stops
-        with arm.lock:
-            arm.advance(self.clock_ns())
-            arm.set_target(np.array(pose.position), np.array(pose.orientation), g)
-        self.stopped = False
-        self.setpoints += 1
+        with self.lock:
+            self._advance(self.clock_ns())
+            self._target = pose_to_matrix(pose)
+            self._width = float(gripper_width_m)
+            self.stopped = False
+            self.setpoints += 1
 
     def _stop(self) -> None:
-        arm = self.arm
-        assert arm is not None
-        with arm.lock:
-            arm.advance(self.clock_ns())
-            arm.halt()
-        self.stopped = True
+        with self.lock:
+            self._advance(self.clock_ns())
+            # The world's arm has no deceleration phase: holding the current pose stops it dead.
+            self._target = self.world.tool.copy()
+            self._width = float(self.world.width)
+            self._moving = False
+            self.stopped = True
+
+    def cameras(self) -> dict[str, Any]:
+        """RGB images (``<name>_image``, uint8 H×W×3) of the configured cameras and their poses
+        (``<name>_pose``, 4×4 in the base frame): ``ego`` is the fixed egocentric camera T^H."""
+        c: SimConfig = self.config  # type: ignore[assignment]
+        out: dict[str, Any] = {}
+        with self.lock:
+            self._advance(self.clock_ns())
+            for cam in c.cameras:
+                out[f"{cam}_image"] = self.world.render(cam, c.camera_size)
+                out[f"{cam}_pose"] = self.world.camera_pose(cam)
+            out["task"] = self.world.task.name
+            out["progress"] = self.world.progress()
+            out["success"] = self.world.success()
+        return out
 
 
-__all__ = ["SimConfig", "SimRobot", "KinematicArm"]
+__all__ = ["SimConfig", "SimRobot", "CAMERAS"]

@@ -50,6 +50,7 @@ from egoguide.protocol.auth import ReplayWindow, generate_key, load_key
 from egoguide.protocol.errors import ReplayError
 from egoguide.protocol.messages import Heartbeat, RobotCommand, RobotState
 from egoguide.protocol.transport.base import Received, Transport
+from egoguide.protocol.transport.common import TransportError
 from egoguide.protocol.types import Pose
 
 from .safety import SafetyConfigError, SafetyLimits, Setpoint, check_command_times, clip_target, rate_limit
@@ -57,6 +58,7 @@ from .safety import SafetyConfigError, SafetyLimits, Setpoint, check_command_tim
 log = logging.getLogger(__name__)
 
 MODES_STOPPED = ("idle", "stopped", "estop", "fault")
+TRANSPORT_GIVE_UP_S = 5.0  # a transport failing this long ends the process (systemd restarts it)
 
 
 class BridgeConfigError(ValueError):
@@ -105,6 +107,7 @@ class Counters:
     cycles: int = 0
     overruns: int = 0  # control cycles that started more than a period late
     ignored: int = 0  # other message types on the command channel
+    transport_errors: int = 0
 
 
 class Trajectory:
@@ -184,6 +187,7 @@ class RobotBridge:
         self.controller: tuple[str, int] | None = None  # (sender, epoch) in control
         self.newest: dict[tuple[str, int], int] = {}  # highest applied envelope seq per (sender, epoch)
         self._last_cycle_ns = 0
+        self._transport_failing_since: float | None = None
         self._last_state_ns = 0
         self._last_status_ns = 0
         self._last_heartbeat_ns = 0
@@ -230,7 +234,22 @@ class RobotBridge:
         n = 0
         end = time.monotonic() + timeout_s
         while True:
-            r = self.transport.recv(timeout=max(0.0, end - time.monotonic()))
+            try:
+                r = self.transport.recv(timeout=max(0.0, end - time.monotonic()))
+            except TransportError as e:
+                # e.g. LCM's handle interrupted by a signal (SIGTERM), or a vanished interface. No
+                # command can arrive meanwhile, so the watchdog stops the arm; if it lasts, give up
+                # and let systemd restart us.
+                self.counters.transport_errors += 1
+                now = time.monotonic()
+                if self._transport_failing_since is None:
+                    self._transport_failing_since = now
+                    log.warning("robot-bridge: transport error: %s", e)
+                elif now - self._transport_failing_since > TRANSPORT_GIVE_UP_S:
+                    raise
+                time.sleep(min(max(0.0, end - now), 0.01))
+                return n
+            self._transport_failing_since = None
             if r is None:
                 return n
             self.handle(r)
@@ -495,6 +514,8 @@ class RobotBridge:
             parts.append("clips: " + ", ".join(f"{k} {v}" for k, v in c.clips.most_common(4)))
         if c.watchdog_stops or c.estops:
             parts.append(f"watchdog stops {c.watchdog_stops}, estops {c.estops}")
+        if c.transport_errors or st.malformed:
+            parts.append(f"bus errors {c.transport_errors}, malformed {st.malformed}")
         if self.faults:
             parts.append("faults: " + "; ".join(self.faults)[:60])
         return " | ".join(parts)
@@ -625,7 +646,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from egoguide.protocol.transport import TransportError, open_transport
+    from egoguide.protocol.transport import open_transport
 
     try:
         cfg = load_config(args.config, args.robot, _overrides(args))
@@ -639,7 +660,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     if cfg.key is None:
         log.warning("robot-bridge: no key configured: commands are not authenticated (allowed for sim only)")
     svc = Service("robot-bridge")
-    svc.install_signal_handlers()
     b = cfg.bridge
     try:
         transport = open_transport(b.lcm_url, key=cfg.key, sender=b.sender, clock="bridge",
@@ -656,6 +676,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"robot-bridge: {e}", file=sys.stderr)
         transport.close()
         return 1
+    svc.install_signal_handlers()
     svc.ready(f"{cfg.robot_name} connected, {bridge.control_hz:g} Hz, listening on {b.lcm_url}")
     try:
         bridge.run()

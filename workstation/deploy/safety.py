@@ -37,7 +37,7 @@ class SafetyConfigError(ValueError):
 class SafetyLimits:
     """Defaults suit a table-mounted 7-DoF arm with the table top at z = 0; set them for your cell."""
 
-    workspace_min: tuple[float, float, float] = (0.25, -0.45, 0.0)  # metres, base frame
+    workspace_min: tuple[float, float, float] = (0.15, -0.45, 0.0)  # metres, base frame
     workspace_max: tuple[float, float, float] = (0.80, 0.45, 0.60)
     table_z_m: float = 0.0  # table surface height in the base frame
     min_clearance_m: float = 0.01  # the tool point stays at least this far above the table
