@@ -15,6 +15,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "protocol": ("egoguide.cli.basic", "decode and pretty-print a message; print the spec version"),
     "fuzz": ("egoguide.protocol.fuzz", "fuzz every decoder (coverage-guided with atheris where installed)"),
     "robot-bridge": ("egoguide.workstation.deploy.bridge", "the robot bridge: safety limits, watchdog, auth"),
+    "edge": ("egoguide.edge.cli", "the Raspberry Pi edge service: capture, merge and stream"),
+    "emulate": ("egoguide.hw.emulate_cli", "emulated headset, encoder, or a whole rig on loopback"),
+    "calibrate": ("egoguide.hw.calibrate_cli", "calibration tools (gripper encoder, ...)"),
 }
 
 

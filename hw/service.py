@@ -164,6 +164,11 @@ class Service:
     def stopping(self) -> bool:
         return self._stop.is_set()
 
+    @property
+    def stop_event(self) -> threading.Event:
+        """Set when a stop was requested (for threads that wait on it)."""
+        return self._stop
+
     def request_stop(self, reason: str = "stop requested") -> None:
         if not self._stop.is_set():
             self.stop_reason = reason

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from egoguide.protocol import DeviceInfo
 
 from ..registry import DeviceError
-from ..ringbuffer import TimeRing, interpolate_scalar
+from ..ringbuffer import TimeRing, interpolate_scalar, rate_from_times
 from ..service import ErrorCounter
 from .base import RotaryError, RotaryReading, RotarySensor
 from .calibration import GripperCalibration
@@ -172,8 +172,7 @@ class RotarySampler:
 
     def measured_rate_hz(self, window_s: float = 1.0) -> float:
         now = time.monotonic_ns()
-        n = len(self.ring.between(now - int(window_s * 1e9), now))
-        return n / window_s
+        return rate_from_times([t for t, _ in self.ring.between(now - int(window_s * 1e9), now)], now)
 
     def info(self) -> DeviceInfo:
         now = time.monotonic_ns()
