@@ -128,4 +128,13 @@ def interpolate_scalar(ring: TimeRing[float], t_ns: int, max_gap_ns: int, max_ho
     return best
 
 
-__all__ = ["TimeRing", "interpolate_scalar"]
+def rate_from_times(times: list[int], now_ns: int) -> float:
+    """Events per second from the event times within a window: (n-1) intervals over first-to-now, so
+    a fresh stream reads right at once and a stalled one decays toward 0."""
+    if len(times) < 2:
+        return 0.0
+    span = now_ns - times[0]
+    return (len(times) - 1) * 1e9 / span if span > 0 else 0.0
+
+
+__all__ = ["TimeRing", "interpolate_scalar", "rate_from_times"]

@@ -9,6 +9,7 @@ import itertools
 import time
 
 import pytest
+
 from egoguide.hw.registry import BackendUnavailable, DeviceURLError
 from egoguide.hw.rotary import (
     EncoderMotion,

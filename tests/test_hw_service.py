@@ -12,6 +12,7 @@ import sys
 import textwrap
 
 import pytest
+
 from egoguide.hw.service import ErrorCounter, Notifier, Service, watchdog_interval_s
 
 try:
