@@ -6,13 +6,21 @@ arrived and t3 when it sends the ``TimeSyncReply`` (its clock); the client stamp
     offset = ((t2 - t1) + (t3 - t4)) / 2          # remote clock - local clock
     rtt    = (t4 - t1) - (t3 - t2)                # time on the wire, both ways
 
-Whatever the path delays, the true offset at the exchange lies within ``offset ± rtt/2``; the error
-of one sample is half the *difference* of the two one-way delays. Samples whose round trip is close
-to the minimum had little queueing on either leg, so the estimator keeps the lowest-RTT fraction of a
-sliding window and fits ``offset(t) = a + skew·(t − t_ref)`` through them by least squares (a
-constant until the window spans long enough to see drift). A constant asymmetry of the two legs' base
-delays cannot be observed by any such exchange; it is inside the reported uncertainty
-(half the minimum RTT) but not removed.
+Whatever the path delays, the true offset at the exchange lies between ``t3 − t4`` (as if the reply
+took no time) and ``t2 − t1`` (as if the request took none), i.e. within ``offset ± rtt/2``; one
+sample's error is half the *difference* of its two one-way delays.
+
+Minimum-delay filtering, per leg: over a sliding window, the fit uses the *upper envelope* (the
+least-delayed requests) and the *lower envelope* (the least-delayed replies). This refines NTP's
+minimum-RTT filter (RFC 5905 §10): the two legs need not reach their minimum in the same exchange,
+so asymmetric queueing (Wi-Fi uplink vs downlink) averages out. The model is a line,
+``offset(t) = a + skew·(t − t_ref)``: for each skew the envelopes give a band, and the skew that makes
+the band widest is the one the data support (convex-hull clock fitting, as in Zhang, Liu & Xia 2002);
+of the skews within ``skew_tolerance_ns`` of that best band, the one closest to zero is taken, so a
+short or sparse window does not invent drift. The estimate is the middle of the band, and its half-width
+(plus that tolerance and the extrapolation since the last sample) is the reported uncertainty. Until
+the window spans ``min_skew_span_s`` the skew is held at 0. A constant asymmetry of the two legs'
+*base* delays cannot be observed by any such exchange; it lies inside the uncertainty but is not removed.
 
 A sample that the model cannot explain even allowing its own ±rtt/2 is evidence of a clock step;
 ``step_confirm`` such samples in a row make the estimator drop its window and start again from
@@ -31,6 +39,8 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 from .messages import TimeSyncReply, TimeSyncRequest
 
@@ -54,13 +64,13 @@ class SyncSample:
 class ClockSyncConfig:
     window_s: float = 30.0  # samples older than this (local time) leave the fit
     max_samples: int = 512
-    best_fraction: float = 0.1  # the lowest-RTT share of the window that the fit uses
-    min_best: int = 5  # ... but at least this many samples
     min_samples: int = 5  # samples before ``synced``
-    min_skew_span_s: float = 10.0  # fit a slope only once the chosen samples span this long
-    max_skew_ppm: float = 500.0  # clamp: crystals drift tens of ppm; more is noise in a short window
+    min_skew_span_s: float = 3.0  # fit a slope only once the window spans this long
+    max_skew_ppm: float = 200.0  # search range; crystals drift tens of ppm
+    skew_tolerance_ns: int = 100_000  # prefer the least skew whose band is within this of the best
+    unmodelled_skew_ppm: float = 100.0  # drift allowed for in the uncertainty while skew is held at 0
+    residual_skew_ppm: float = 10.0  # ... and once it is fitted, per second since the last sample
     max_rtt_ns: int = 1_000_000_000  # an exchange slower than this is discarded
-    unmodelled_skew_ppm: float = 100.0  # drift allowed for in the uncertainty before a slope is fitted
     step_margin_ns: int = 2_000_000  # slack beyond rtt/2 + uncertainty before a sample looks stepped
     step_confirm: int = 3  # consecutive inconsistent samples that mean "the clock stepped"
 
@@ -78,12 +88,10 @@ class ClockSyncEstimator:
         self.accepted = 0
         # fit: offset(t) = a + b * (t - t_ref) ; ns and ns/ns
         self._t_ref = 0
-        self._a = 0.0
-        self._b = 0.0
-        self._rms = 0.0
-        self._b_se = 0.0
+        self._a = 0.0  # offset at t_ref, ns
+        self._b = 0.0  # skew, ns per second
+        self._half_width = 0.0
         self._min_rtt = 0
-        self._t_mean = 0
         self._fitted = False
 
     # -- input --------------------------------------------------------------------------------------
@@ -146,28 +154,46 @@ class ClockSyncEstimator:
         if not q:
             self._fitted = False
             return
-        n = len(q)
-        k = min(n, max(self.cfg.min_best, int(round(n * self.cfg.best_fraction))))
-        best = sorted(q, key=lambda s: s.rtt_ns)[:k]
+        cfg = self.cfg
         t_ref = q[-1].t_ns
-        xs = [(s.t_ns - t_ref) / 1e9 for s in best]  # seconds, <= 0
-        ys = [s.offset_ns for s in best]
-        mx = sum(xs) / k
-        my = sum(ys) / k
-        sxx = sum((x - mx) ** 2 for x in xs)
-        span = max(xs) - min(xs)
-        b = 0.0  # ns per second
-        if k >= 3 and span >= self.cfg.min_skew_span_s and sxx > 0:
-            b = sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sxx
-            lim = self.cfg.max_skew_ppm * 1e3  # ppm -> ns/s
-            b = max(-lim, min(lim, b))
-        a = my - b * mx
-        res = [y - (a + b * x) for x, y in zip(xs, ys, strict=True)]
-        rms = (sum(r * r for r in res) / k) ** 0.5
-        self._b_se = (rms / sxx**0.5) if (b and sxx > 0) else 0.0
-        self._t_ref, self._a, self._b, self._rms = t_ref, a, b, rms
-        self._t_mean = t_ref + int(mx * 1e9)
-        self._min_rtt = best[0].rtt_ns
+        x = np.fromiter((s.t_ns - t_ref for s in q), dtype=np.float64, count=len(q))  # ns, <= 0
+        o = np.fromiter((s.offset_ns for s in q), dtype=np.float64, count=len(q))
+        r = np.fromiter((s.rtt_ns for s in q), dtype=np.float64, count=len(q))
+        hi_pts, lo_pts = o + r / 2, o - r / 2  # per sample: t2 - t1 and t3 - t4
+
+        def band(b: float) -> tuple[float, float]:
+            return float(np.min(hi_pts - b * x)), float(np.max(lo_pts - b * x))
+
+        def width(b: float) -> float:
+            up, lo = band(b)
+            return up - lo
+
+        b = 0.0
+        if len(q) >= 3 and -float(x[0]) >= cfg.min_skew_span_s * 1e9:
+            # width(b) is concave (a min of lines minus a max of lines): ternary search for the top.
+            lo_b, hi_b = -cfg.max_skew_ppm * 1e-6, cfg.max_skew_ppm * 1e-6
+            for _ in range(30):  # 400 ppm * (2/3)^30: far below a ppm
+                m1, m2 = lo_b + (hi_b - lo_b) / 3, hi_b - (hi_b - lo_b) / 3
+                if width(m1) < width(m2):
+                    lo_b = m1
+                else:
+                    hi_b = m2
+            best_b = (lo_b + hi_b) / 2
+            floor = width(best_b) - cfg.skew_tolerance_ns
+            if width(0.0) < floor:
+                # Walk from the best skew towards zero while the band stays within tolerance.
+                inner, outer = best_b, 0.0
+                for _ in range(30):
+                    mid = (inner + outer) / 2
+                    if width(mid) >= floor:
+                        inner = mid
+                    else:
+                        outer = mid
+                b = inner
+        up, lo = band(b)
+        self._t_ref, self._a, self._b = t_ref, (up + lo) / 2, b * 1e9  # b kept in ns per second
+        self._half_width = (up - lo) / 2
+        self._min_rtt = int(r.min())
         self._fitted = True
 
     # -- output -------------------------------------------------------------------------------------
@@ -175,11 +201,11 @@ class ClockSyncEstimator:
         return self._a + self._b * ((t_ns - self._t_ref) / 1e9)
 
     def _uncertainty_at(self, t_ns: int) -> float:
-        dt = abs(t_ns - self._t_mean) / 1e9  # s
-        # With a slope: its standard error. With only a constant: the drift it cannot see yet.
-        rate = self._b_se if self._b else self.cfg.unmodelled_skew_ppm * 1e3  # ns/s
-        drift = dt * rate
-        return self._min_rtt / 2 + 2 * self._rms + drift
+        cfg = self.cfg
+        dt = abs(t_ns - self._t_ref) / 1e9  # s since (or before) the newest sample
+        rate = (cfg.residual_skew_ppm if self._b else cfg.unmodelled_skew_ppm) * 1e3  # ns/s
+        # A negative half-width means samples disagree (jitter below the model); count it as spread.
+        return abs(self._half_width) + (cfg.skew_tolerance_ns if self._b else 0) + dt * rate
 
     @property
     def synced(self) -> bool:
@@ -207,8 +233,8 @@ class ClockSyncEstimator:
         return self.offset_at(self._now())
 
     def uncertainty_at(self, local_t_ns: int) -> int:
-        """A bound on |estimate − truth| at ``local_t_ns``: half the best RTT, twice the fit residual,
-        and the slope's standard error carried from the fitted samples' centre."""
+        """A bound on |estimate − truth| at ``local_t_ns``: the half-width of the band between the
+        envelopes (at most half the minimum RTT), the skew tolerance, and drift since the newest sample."""
         if not self._fitted:
             return 2**62
         return int(self._uncertainty_at(local_t_ns))
@@ -232,6 +258,7 @@ class ClockSyncEstimator:
     def summary(self) -> dict[str, Any]:
         return {"synced": self.synced, "offset_ns": self.offset_ns, "uncertainty_ns": self.uncertainty_ns
                 if self._fitted else None, "skew_ppm": round(self.skew_ppm, 3), "min_rtt_ns": self._min_rtt,
+                "half_width_ns": int(self._half_width),
                 "samples": len(self._samples), "steps": self.steps, "rejected": self.rejected}
 
 
@@ -281,7 +308,7 @@ class TimeSyncClient:
         *,
         clock_ns: ClockFn = time.monotonic_ns,
         fast_hz: float = 10.0,
-        slow_hz: float = 1.0,
+        slow_hz: float = 2.0,
         fast_count: int = 30,
         addr: tuple[str, int] | None = None,
         use_recv_stamp: bool | None = None,
