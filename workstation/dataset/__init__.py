@@ -1,0 +1,1 @@
+"""Dataset tools over the store: statistics (the paper's table), LeRobotDataset v3.0 export."""
