@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 import pytest
+
 from egoguide.protocol import Heartbeat, TimeSyncReply, TimeSyncRequest
 from egoguide.protocol.clocksync import (
     ClockSyncConfig,

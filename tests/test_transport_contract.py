@@ -10,6 +10,7 @@ import time
 import cv2
 import numpy as np
 import pytest
+
 from egoguide.protocol import (
     MESSAGE_TYPES,
     DeviceInfo,

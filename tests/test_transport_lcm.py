@@ -12,6 +12,7 @@ import threading
 
 import lcm
 import pytest
+
 from egoguide.protocol import Guidance, Heartbeat, TaskList, decode_envelope
 from egoguide.protocol.channels import GUIDANCE, HEARTBEAT
 from egoguide.protocol.transport import TransportError, open_transport

@@ -10,6 +10,7 @@ import struct
 import time
 
 import pytest
+
 from egoguide.protocol import FragmentError, Heartbeat, Limits, OversizeError, ProtocolError, encode
 from egoguide.protocol.transport import TransportError, open_transport
 from egoguide.protocol.transport.fragment import HEADER, HEADER_LEN, MAGIC, Fragmenter, Reassembler
@@ -338,3 +339,27 @@ def test_open_transport_urls():
 def test_bad_urls_are_clear_errors(url, match):
     with pytest.raises(TransportError, match=match):
         open_transport(url)
+
+
+def test_threads_sending_at_once_never_reuse_a_sequence_number():
+    import threading
+
+    key = b"k" * 32
+    rx = UdpTransport(bind=("127.0.0.1", 0), key=key)
+    tx = UdpTransport(peer=rx.local_addr, bind=("127.0.0.1", 0), sender="edge", key=key)
+    try:
+        def burst(k):
+            for i in range(50):
+                tx.send(Heartbeat(role="edge", status=f"{k}-{i}"))
+
+        threads = [threading.Thread(target=burst, args=(k,)) for k in range(4)]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join(10)
+        got = rx.drain(timeout=0.3)
+        assert len(got) == 200 and len({r.env.seq for r in got}) == 200
+        assert rx.stats.replayed == 0
+    finally:
+        tx.close()
+        rx.close()

@@ -112,6 +112,7 @@ class LcmTransport(Transport):
         self._badlog = RateLimitedLog(log, log_interval_s)
         self._queue: deque[tuple[str, bytes, int]] = deque()
         self._closed = False
+        self._send_lock = threading.Lock()  # unique sequence numbers when several threads publish
         self.url = url
         if lc is None:
             full = _with_recv_buf(url)
@@ -168,7 +169,9 @@ class LcmTransport(Transport):
     def send(self, msg: Any, *, channel: str | None = None, addr: tuple[str, int] | None = None) -> int:
         """Publish ``msg`` on its type's channel (or ``channel``). ``addr`` is meaningless here."""
         ch = self.channel_of(msg) if channel is None else channel
-        return self.send_encoded(self.encoder.encode(msg), ch)
+        with self._send_lock:
+            data = self.encoder.encode(msg)
+        return self.send_encoded(data, ch)
 
     def send_encoded(self, data: bytes, channel: str) -> int:
         self._check_channel(channel, "channel")

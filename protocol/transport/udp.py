@@ -21,6 +21,7 @@ import select
 import socket
 import struct
 import sys
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -85,6 +86,9 @@ class UdpTransport(Transport):
         self.peer: Addr | None = resolve(*peer) if peer is not None else None
         self.last_sender: Addr | None = None
         self._closed = False
+        # Several threads may send (frames, relayed guidance): sequence numbers and fragment ids must
+        # stay unique, or the receiver's replay window would drop the duplicates.
+        self._send_lock = threading.RLock()
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._setup_socket(resolve(*bind), rcvbuf, timestamps)
@@ -147,14 +151,16 @@ class UdpTransport(Transport):
                 self.stats.errors_by_code["no_peer"] = self.stats.errors_by_code.get("no_peer", 0) + 1
                 return 0
             raise TransportError("UdpTransport has no peer: give one at open time or pass addr=")
-        return self.send_encoded(self.encoder.encode(msg), dest)
+        with self._send_lock:
+            return self.send_encoded(self.encoder.encode(msg), dest)
 
     def send_encoded(self, data: bytes, addr: Addr | None = None) -> int:
         """Send an already encoded message (e.g. one being forwarded unchanged)."""
         dest = self.destination(addr)
         if dest is None:
             raise TransportError("UdpTransport has no peer: give one at open time or pass addr=")
-        datagrams = self.fragmenter.split(data)
+        with self._send_lock:
+            datagrams = self.fragmenter.split(data)
         try:
             for d in datagrams:
                 self.sock.sendto(d, dest)
