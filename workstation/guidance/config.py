@@ -57,7 +57,10 @@ class GuidanceConfig:
     encoders: list[EncoderSpec] = field(default_factory=lambda: [EncoderSpec("builtin")])
     views: tuple[str, ...] = VIEWS
     # --- scores (paper §3.2) ---
-    k: int = 10  # image similarity = mean cosine to the k nearest stored features
+    # image similarity = mean cosine to the k nearest stored features. k sets how many similar stored
+    # states it takes for a state to count as covered: k = 1 drops an exact repeat to ~0, larger k asks for
+    # about k repeats (a density); 3 is a compromise (see README)
+    k: int = 3
     pose_k: int = 1  # pose similarity: nearest neighbour (the paper) unless raised
     min_items: int = 20  # a memory scores only once this many items have a defined reference value
     loo: str = "episode"  # reference distribution: leave-one-"episode"-out or leave-one-"item"-out k-NN
