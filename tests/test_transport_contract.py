@@ -30,7 +30,7 @@ from egoguide.protocol import (
     TimeSyncRequest,
     encode,
 )
-from egoguide.protocol.transport import open_transport
+from egoguide.protocol.transport import TransportError, open_transport
 from egoguide.protocol.transport.lcm import LcmTransport
 
 KEY = bytes(range(32))
@@ -228,3 +228,11 @@ class TestTransportContract:
         pair.tx.send(Heartbeat(role="b"))
         it = iter(pair.rx)
         assert [next(it).msg.role, next(it).msg.role] == ["a", "b"]
+
+    def test_closed_transport_says_so(self, kind):
+        p = Pair(kind)
+        p.close()
+        with pytest.raises(TransportError, match="closed"):
+            p.tx.send(Heartbeat(role="x"))
+        with pytest.raises(TransportError, match="closed"):
+            p.rx.recv(timeout=0)

@@ -174,6 +174,8 @@ class LcmTransport(Transport):
         return self.send_encoded(data, ch)
 
     def send_encoded(self, data: bytes, channel: str) -> int:
+        if self._closed:
+            raise TransportError("transport is closed")
         self._check_channel(channel, "channel")
         if len(data) > self.limits.max_message_bytes:
             raise OversizeError(f"message of {len(data)} B > limit {self.limits.max_message_bytes}")

@@ -156,6 +156,8 @@ class UdpTransport(Transport):
 
     def send_encoded(self, data: bytes, addr: Addr | None = None) -> int:
         """Send an already encoded message (e.g. one being forwarded unchanged)."""
+        if self._closed:
+            raise TransportError("transport is closed")
         dest = self.destination(addr)
         if dest is None:
             raise TransportError("UdpTransport has no peer: give one at open time or pass addr=")
