@@ -169,48 +169,6 @@ class CameraModel(ABC):
         """Largest angle (radians) from the optical axis at which a ray can still be projected."""
         return float(self._theta_max)  # type: ignore[attr-defined]
 
-    def cone_bounds(self, centre: np.ndarray, radius: float, pad: float = 1.0
-                    ) -> tuple[int, int, int, int] | None:
-        """A pixel rectangle (u0, v0, u1, v1), end-exclusive and clipped to the image, that contains the
-        image of a sphere (camera frame centre, radius), or None if the sphere is certainly outside the
-        view. Used by the renderer to test only the pixels an object can cover. Conservative: falls
-        back to the whole image when the sphere's outline cannot be projected reliably."""
-        c = np.asarray(centre, dtype=np.float64)
-        dist = float(np.linalg.norm(c))
-        full = (0, 0, self.width, self.height)
-        if dist <= radius * 1.02 + 1e-9:
-            return full
-        beta = math.asin(min(1.0, radius / dist))
-        axis = c / dist
-        theta_c = math.acos(max(-1.0, min(1.0, axis[2])))
-        if theta_c - beta > self._theta_max:  # type: ignore[attr-defined]
-            return None
-        if theta_c + beta >= self._theta_max * 0.999:  # type: ignore[attr-defined]
-            return full
-        # Sample the cone's boundary circle on the unit sphere and project it. The image of a cap is a
-        # smooth convex-ish blob; 24 samples plus a pad proportional to its size bound it safely.
-        a = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        e1 = np.cross(axis, a)
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(axis, e1)
-        ang = np.linspace(0.0, 2 * np.pi, 24, endpoint=False)
-        dirs = (math.cos(beta) * axis[None, :]
-                + math.sin(beta) * (np.cos(ang)[:, None] * e1[None, :] + np.sin(ang)[:, None] * e2[None, :]))
-        uv, ok = self.project(dirs)
-        if not ok.all():
-            return full
-        lo = uv.min(axis=0)
-        hi = uv.max(axis=0)
-        # Between samples 15° apart the outline can bulge by ~1 - cos(7.5°) ≈ 0.9 % of its extent.
-        extra = 0.02 * (hi - lo) + pad
-        u0 = max(0, int(math.floor(lo[0] - extra[0] + 0.5)))
-        v0 = max(0, int(math.floor(lo[1] - extra[1] + 0.5)))
-        u1 = min(self.width, int(math.ceil(hi[0] + extra[0] + 0.5)))
-        v1 = min(self.height, int(math.ceil(hi[1] + extra[1] + 0.5)))
-        if u0 >= u1 or v0 >= v1:
-            return None
-        return (u0, v0, u1, v1)
-
     def to_dict(self) -> dict[str, Any]:
         return camera_to_dict(self)
 
