@@ -76,7 +76,8 @@ class EdgeService:
         self._stop = threading.Event()
         self._control: threading.Thread | None = None
         self._next_status = 0.0
-        self._next_tick = 0
+        self._last_emit_t = 0  # when the last frame was emitted (monotonic ns)
+        self._last_frame_t = 0  # capture time of the last camera frame
         self.metrics: dict[str, deque[float]] = {k: deque(maxlen=20000) for k in
                                                  ("jpeg_ms", "merge_ms", "send_ms", "cost_ms", "wait_ms",
                                                   "latency_ms", "pairing_error_ms")}
@@ -185,13 +186,22 @@ class EdgeService:
         assert self.merger is not None
         period = 1.0 / self.cfg.edge.frame_rate_hz
         f = None
+        now = time.monotonic_ns()
         if self.camera is not None:
-            f = self.camera.get(timeout=1.5 * max(period, 1.0 / max(self.camera.camera.fps, 0.1)))
-        if f is None:  # no camera, or it is down: keep the stream going on our own tick
-            now = time.monotonic_ns()
-            if self._next_tick > now:
-                time.sleep((self._next_tick - now) / 1e9)
-            self._next_tick = max(self._next_tick + int(period * 1e9), time.monotonic_ns())
+            # A live camera sets the pace (with some slack for its jitter); once it has missed a frame,
+            # our own tick does, so the stream keeps its rate while the camera is away.
+            cam_period = 1e9 / max(self.camera.camera.fps, 0.1)
+            live = self._last_frame_t and now - self._last_frame_t < 2 * cam_period
+            deadline = (self._last_emit_t + (1.5 * cam_period if live else period * 1e9)) if self._last_emit_t else \
+                now + 1.5 * cam_period
+            f = self.camera.get(timeout=max(0.0, (deadline - now) / 1e9))
+        else:
+            deadline = self._last_emit_t + period * 1e9 if self._last_emit_t else now
+            if deadline > now:
+                time.sleep((deadline - now) / 1e9)
+        if f is not None:
+            self._last_frame_t = f.t_ns
+        self._last_emit_t = time.monotonic_ns()
         c0 = time.perf_counter()
         image = None
         t = f.t_ns if f is not None else time.monotonic_ns()

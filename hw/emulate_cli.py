@@ -81,7 +81,7 @@ def add_headset_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loss", type=float, default=0.0, help="datagram loss probability, each direction")
     p.add_argument("--reorder", type=float, default=0.0, help="probability a packet is held back 1.5 periods")
     p.add_argument("--duplicate", type=float, default=0.0, help="probability a packet is sent twice")
-    p.add_argument("--head-image-hz", type=float, default=36.0, help="head images per second (0: none)")
+    p.add_argument("--head-image-hz", type=float, default=72.0, help="head images per second (0: none)")
     p.add_argument("--head-image-size", type=_size, default=(160, 120))
     p.add_argument("--recording", default="off", help="on, off, or cycle:REC_S:IDLE_S (default off)")
     p.add_argument("--task", default="", help="task name in the packets")

@@ -86,7 +86,7 @@ class HeadsetEmulatorConfig:
     loss: float = 0.0  # probability a datagram is lost, each direction
     reorder: float = 0.0  # probability a packet is held back 1.5 periods (arrives after the next one)
     duplicate: float = 0.0  # probability a packet is sent twice
-    head_image_hz: float = 36.0  # 0: no head images
+    head_image_hz: float = 72.0  # 0: no head images; below ~50 Hz some frames find none within 20 ms
     head_image_size: tuple[int, int] = (160, 120)
     head_image_quality: int = 70
     seed: int = 0
@@ -131,6 +131,7 @@ class HeadsetEmulator:
         for at_s, ms in sorted(cfg.jumps):
             self.clock.steps.append((now + int(at_s * 1e9), int(ms * 1e6)))
         self.stats = EmulatorStats()
+        self.silent = False  # set to go quiet now (a headset taken off, Wi-Fi gone), clear to come back
         self.received: list[Any] = []  # the last messages from the edge (bounded)
         self._heap: list[tuple[int, int, bytes, Addr]] = []
         self._heap_cv = threading.Condition()
@@ -163,6 +164,8 @@ class HeadsetEmulator:
         return int((c.latency_ms + self.rng.uniform(0.0, c.jitter_ms)) * 1e6)
 
     def _silent(self, mono_ns: int) -> bool:
+        if self.silent:
+            return True
         s = (mono_ns - self.start_mono_ns) / 1e9
         return any(a <= s < a + d for a, d in self.cfg.silences)
 

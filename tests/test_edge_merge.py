@@ -1,0 +1,117 @@
+"""Pairing and interpolation of headset samples at a wrist frame's time (edge.merge.pair_headset):
+nearest sample within the window, linear + SLERP between the bracketing samples, extrapolation
+from the last two, invalid poses never used."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from egoguide.edge.merge import MergeConfig, pair_headset
+from egoguide.hw.geometry import quat_angle
+from egoguide.hw.headset import Trajectory
+from egoguide.hw.ringbuffer import TimeRing
+from egoguide.protocol import HeadsetPacket
+
+MS = 1_000_000
+PERIOD = 13_888_889  # 72 Hz
+
+
+def ring_from(traj: Trajectory, times_ns: list[int], **kw) -> TimeRing[HeadsetPacket]:
+    r: TimeRing[HeadsetPacket] = TimeRing(1024)
+    for t in times_ns:
+        r.push(t, HeadsetPacket(t_ns=t, head=traj.pose(traj.head(t / 1e9)), wrist=traj.pose(traj.wrist(t / 1e9)),
+                                **kw))
+    return r
+
+
+def pos_err(pose, p):
+    return float(np.linalg.norm(np.asarray(pose.position) - p))
+
+
+@pytest.fixture
+def traj():
+    return Trajectory(seed=3)
+
+
+def test_nearest_sample_is_the_pairing_and_poses_are_interpolated(traj, rng):
+    t0 = 10_000 * MS
+    times = [t0 + k * PERIOD for k in range(100)]
+    ring = ring_from(traj, times)
+    cfg = MergeConfig()
+    for t in rng.integers(times[1], times[-2], 200):
+        t = int(t)
+        pr = pair_headset(ring, t, cfg)
+        assert pr is not None and pr.method == "interpolated"
+        nearest = min(times, key=lambda s: abs(s - t))
+        assert pr.nearest[0] == nearest and abs(nearest - t) <= PERIOD / 2 + 1
+        p, q = traj.wrist(t / 1e9)
+        # linear interpolation over one 72 Hz period of a hand motion: well under a millimetre
+        assert pos_err(pr.wrist, p) < 2e-4
+        assert quat_angle(np.asarray(pr.wrist.orientation), q) < 2e-3
+        hp, hq = traj.head(t / 1e9)
+        assert pos_err(pr.head, hp) < 1e-4 and quat_angle(np.asarray(pr.head.orientation), hq) < 1e-3
+
+
+def test_interpolation_is_exact_at_the_samples_and_between_them(traj):
+    ring = ring_from(traj, [0, 10 * MS])
+    a, b = ring.snapshot()
+    pr = pair_headset(ring, 5 * MS, MergeConfig())
+    mid = (np.asarray(a[1].wrist.position) + np.asarray(b[1].wrist.position)) / 2
+    assert np.allclose(pr.wrist.position, mid)
+    at_a = pair_headset(ring, 0, MergeConfig())
+    assert np.allclose(at_a.wrist.position, a[1].wrist.position)
+    assert quat_angle(np.asarray(at_a.wrist.orientation), np.asarray(a[1].wrist.orientation)) < 1e-6
+
+
+def test_outside_the_window_there_is_no_pairing(traj):
+    ring = ring_from(traj, [0, 100 * MS])  # a 100 ms hole in the stream
+    cfg = MergeConfig(pair_window_ms=20)
+    assert pair_headset(ring, 50 * MS, cfg) is None
+    assert pair_headset(ring, 19 * MS, cfg).nearest[0] == 0
+    # the bracket is too wide to interpolate across: the nearest pose is used as it is
+    pr = pair_headset(ring, 19 * MS, cfg)
+    assert pr.method == "nearest"
+    assert pair_headset(ring, 121 * MS, cfg) is None
+    assert pair_headset(TimeRing(8), 0, cfg) is None
+
+
+def test_extrapolation_from_the_last_two_samples(traj):
+    times = [k * PERIOD for k in range(10)]
+    ring = ring_from(traj, times)
+    t = times[-1] + 5 * MS
+    pr = pair_headset(ring, t, MergeConfig())
+    assert pr.method == "extrapolated" and pr.nearest[0] == times[-1]
+    p, _ = traj.wrist(t / 1e9)
+    held = ring.latest()[1].wrist
+    assert pos_err(pr.wrist, p) < pos_err(held, p)  # better than holding the last pose
+    assert pos_err(pr.wrist, p) < 3e-4
+    far = pair_headset(ring, times[-1] + 19 * MS, MergeConfig(max_extrapolation_ms=10))
+    assert far.method == "nearest"
+
+
+def test_invalid_poses_are_never_used(traj):
+    ring = ring_from(traj, [0, PERIOD], wrist_valid=False)
+    pr = pair_headset(ring, PERIOD // 2, MergeConfig())
+    assert pr is not None and pr.wrist is None and pr.head is not None
+    # one side invalid: the nearest valid one stands in, never a blend with garbage
+    ring2 = ring_from(traj, [0])
+    ring2.push(PERIOD, HeadsetPacket(t_ns=PERIOD, head=ring2.latest()[1].head, wrist=ring2.latest()[1].wrist,
+                                     wrist_valid=False))
+    pr = pair_headset(ring2, PERIOD // 4, MergeConfig())
+    assert pr.wrist == ring2.snapshot()[0][1].wrist
+    pr = pair_headset(ring2, 3 * PERIOD // 4, MergeConfig())
+    assert pr.wrist is None
+
+
+def test_slerp_takes_the_short_way_across_the_double_cover(traj):
+    r: TimeRing[HeadsetPacket] = TimeRing(8)
+    base = traj.pose(traj.wrist(0.0))
+    q = np.asarray(base.orientation)
+    from egoguide.protocol import Pose
+
+    flipped = Pose(base.position, tuple(float(x) for x in -q))  # the same rotation
+    r.push(0, HeadsetPacket(t_ns=0, head=base, wrist=base))
+    r.push(PERIOD, HeadsetPacket(t_ns=PERIOD, head=base, wrist=flipped))
+    pr = pair_headset(r, PERIOD // 2, MergeConfig())
+    assert quat_angle(np.asarray(pr.wrist.orientation), q) < 1e-6

@@ -1,0 +1,240 @@
+"""The edge service end to end in one process, over real sockets: a synthetic camera, the AS5600
+driver on the emulated I²C bus, the headset emulator over UDP, and a stand-in workstation on a real
+UDP transport. Faults (camera unplugged, headset silent, magnet gone, foreign packets) must leave
+the stream running with the right Missing bits."""
+
+from __future__ import annotations
+
+import io
+import os
+import socket
+import threading
+import time
+
+import pytest
+
+from egoguide.edge.config import config_from_dict
+from egoguide.edge.service import EdgeService
+from egoguide.hw.headset import HeadsetEmulator, HeadsetEmulatorConfig
+from egoguide.hw.rotary import EncoderMotion, GripperCalibration
+from egoguide.hw.rotary.i2c_emulator import EmulatedAS5600, emulated_i2c_bus, remove_emulated_i2c_bus
+from egoguide.protocol import DeviceStatus, EdgeFrame, Guidance, Missing, RecorderEvent, TimeSyncReply
+from egoguide.protocol.clocksync import TimeSyncClient
+from egoguide.protocol.transport import open_transport
+
+
+def free_ports(n):
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+def names(fs):
+    return [Missing(f.missing).names() for f in fs]
+
+
+def wait_until(pred, timeout=4.0, step=0.02):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step)
+    return pred()
+
+
+class Rig:
+    def __init__(self, tmp):
+        hs, guid, ctrl, ws, ex = free_ports(5)
+        self.node = tmp / "video0"
+        self.node.touch()
+        self.bus = f"edge{id(self)}"
+        self.motion = EncoderMotion()
+        self.motion.hold(3900 + 500)  # half open, across the wrap from closed
+        emulated_i2c_bus(self.bus).attach(0x36, EmulatedAS5600(self.motion))
+        cal = tmp / "gripper.json"
+        GripperCalibration.fit([(3900, 0.0), (804, 0.1)]).save(cal)
+        self.cfg = config_from_dict({
+            "edge": {"sender": "edge-test", "status_interval_s": 0.5, "ready_timeout_s": 3.0},
+            "camera": {"device": f"synthetic://?width=320&height=240&fps=20&device={self.node}"},
+            "encoder": {"device": f"emulated-i2c://{self.bus}/0x36", "calibration": str(cal)},
+            "headset": {"bind": f"127.0.0.1:{hs}", "exumi_bind": f"127.0.0.1:{ex}", "guidance_port": guid},
+            "workstation": {"url": f"udp://127.0.0.1:{ws}?bind=127.0.0.1:{ctrl}"},
+            "merge": {"state_hold_s": 0.5},
+        })
+        self.ws = open_transport(f"udp://127.0.0.1:{ctrl}?bind=127.0.0.1:{ws}", sender="ws", clock="ws")
+        self.out = io.StringIO()
+        self.emu = HeadsetEmulator(HeadsetEmulatorConfig(edge=("127.0.0.1", hs), bind=("127.0.0.1", guid),
+                                                         offset_ms=250, skew_ppm=50, jitter_ms=2,
+                                                         recording="on", task="pick", head_image_hz=72),
+                                   out=self.out).start()
+        self.edge = EdgeService(self.cfg).start()
+        assert self.edge.wait_ready(3.0)
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._loop, daemon=True)
+        self.thread.start()
+        self.frames: list[EdgeFrame] = []
+        self.status: list[DeviceStatus] = []
+        self.others: list = []
+        self._rx = threading.Thread(target=self._recv, daemon=True)
+        self._rx.start()
+
+    def _loop(self):
+        while not self._stop.is_set():
+            self.edge.step()
+            self.edge.maybe_send_status()
+
+    def _recv(self):
+        while not self._stop.is_set():
+            r = self.ws.recv(timeout=0.05)
+            if r is None:
+                continue
+            if isinstance(r.msg, EdgeFrame):
+                self.frames.append(r.msg)
+            elif isinstance(r.msg, DeviceStatus):
+                self.status.append(r.msg)
+            else:
+                self.others.append(r)
+
+    def frames_after(self, t_ns, n, timeout=4.0):
+        assert wait_until(lambda: sum(1 for f in self.frames if f.t_ns > t_ns) >= n, timeout), \
+            f"only {sum(1 for f in self.frames if f.t_ns > t_ns)} frames"
+        return [f for f in self.frames if f.t_ns > t_ns][:n]
+
+    def close(self):
+        self._stop.set()
+        self.thread.join(timeout=3)
+        self._rx.join(timeout=3)
+        self.edge.close()
+        self.emu.stop()
+        self.ws.close()
+        remove_emulated_i2c_bus(self.bus)
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    r = Rig(tmp_path_factory.mktemp("edge"))
+    assert wait_until(lambda: r.edge.headset.clock_synced, 4.0)
+    yield r
+    r.close()
+
+
+def test_frames_carry_every_modality_when_all_is_well(rig):
+    fs = rig.frames_after(time.monotonic_ns(), 20)
+    for f in fs:
+        assert f.missing == 0, Missing(f.missing).names()
+        assert (f.wrist_image.width, f.wrist_image.height) == (320, 240)
+        assert f.head_image is not None and abs(f.head_image_t_ns - f.t_ns) <= 20e6
+        assert abs(f.pairing_error_ns) <= 20e6 and f.pose_t_ns == f.t_ns + f.pairing_error_ns
+        assert f.gripper_width_m == pytest.approx(0.05, abs=1e-4) and f.encoder_raw == (3900 + 500) % 4096
+        assert f.recording and f.task == "pick"
+        assert abs(f.clock_offset_ns - 250e6) < 2e6 and 0 < f.clock_uncertainty_ns < 10e6
+    assert [f.index for f in fs] == sorted(f.index for f in fs)
+    errs = sorted(abs(f.pairing_error_ns) for f in fs)
+    assert errs[len(errs) // 2] < 7.5e6  # the nearest of a 72 Hz stream is within half a period
+
+
+def test_device_status_at_the_configured_rate(rig):
+    n = len(rig.status)
+    assert wait_until(lambda: len(rig.status) >= n + 2, 2.0)
+    st = rig.status[-1]
+    names = {d.name: d for d in st.devices}
+    assert set(names) == {"camera", "encoder", "headset", "uplink"}
+    assert names["camera"].state == "ok" and names["encoder"].state == "ok" and names["headset"].state == "ok"
+    assert names["encoder"].rate_hz >= 100 and st.frames_sent > 0 and "frames sent" in st.status
+
+
+def test_camera_unplugged_and_back(rig):
+    os.unlink(rig.node)
+    try:
+        t0 = time.monotonic_ns()
+        time.sleep(0.3)
+        fs = rig.frames_after(t0 + 300_000_000, 10)
+        assert all(f.missing & Missing.WRIST_IMAGE and f.wrist_image is None for f in fs), names(fs)
+        assert all(not f.missing & Missing.WRIST_POSE for f in fs), names(fs)  # everything else still there
+        gaps = [(b.t_ns - a.t_ns) / 1e6 for a, b in zip(fs, fs[1:], strict=False)]
+        assert max(gaps) < 80  # still about 20 Hz
+        assert wait_until(lambda: any(d.name == "camera" and d.state == "down" for d in rig.status[-1].devices))
+    finally:
+        rig.node.touch()
+    t1 = time.monotonic_ns()
+    assert wait_until(lambda: any(f.t_ns > t1 and f.wrist_image is not None for f in rig.frames), 4.0)
+    assert rig.edge.camera.reconnects >= 1
+
+
+def test_headset_silent_for_seconds(rig):
+    rig.emu.silent = True
+    try:
+        t0 = time.monotonic_ns()
+        time.sleep(1.2)
+        fs = rig.frames_after(t0 + 100_000_000, 15)
+        unsync = Missing.HEADSET_UNSYNCED | Missing.WRIST_POSE | Missing.HEAD_POSE | Missing.HEAD_IMAGE
+        assert all(f.missing & unsync == unsync for f in fs), names(fs)
+        assert all(not f.missing & Missing.GRIPPER and f.wrist_image is not None for f in fs), names(fs)
+        held = [f.recording for f in fs if f.t_ns < t0 + 400_000_000]
+        late = [f.recording for f in fs if f.t_ns > t0 + 700_000_000]
+        assert all(held) and late and not any(late)  # the state is held for state_hold_s, then dropped
+        assert any(d.name == "headset" and d.state == "down" for d in rig.edge.devices())
+    finally:
+        rig.emu.silent = False
+    t1 = time.monotonic_ns()
+    assert wait_until(lambda: any(f.t_ns > t1 and f.missing == 0 for f in rig.frames), 4.0)
+
+
+def test_magnet_lost_flags_the_gripper(rig):
+    rig.motion.magnet = "absent"
+    try:
+        time.sleep(0.2)
+        fs = rig.frames_after(time.monotonic_ns(), 5)
+        assert all(f.missing & Missing.GRIPPER and f.gripper_width_m is None for f in fs)
+        assert all(f.wrist_image is not None for f in fs)
+        assert rig.edge.gripper.errors.get("magnet") > 10
+    finally:
+        rig.motion.magnet = "ok"
+    t1 = time.monotonic_ns()
+    assert wait_until(lambda: any(f.t_ns > t1 and not f.missing & Missing.GRIPPER for f in rig.frames))
+
+
+def test_guidance_and_recorder_events_reach_the_headset(rig):
+    rig.ws.send(Guidance(frame_index=3, frame_t_ns=0, wrist_novelty=12.5, head_novelty=50.0, pose_novelty=77.0,
+                         recorder_state="recording", episode_id="ep1"))
+    rig.ws.send(RecorderEvent(event="accepted", episode_id="ep1", frames=120))
+    assert wait_until(lambda: rig.emu.stats.guidance >= 1 and rig.emu.stats.recorder_events >= 1)
+    assert "guidance frame=3 wrist=12.5" in rig.out.getvalue()
+    assert "recorder accepted episode=ep1 frames=120" in rig.out.getvalue()
+
+
+def test_the_workstation_can_sync_its_clock_to_the_edge(rig):
+    client = TimeSyncClient(rig.ws, fast_hz=50)
+    end = time.monotonic() + 3
+    n0 = len(rig.others)
+    while time.monotonic() < end and not client.est.synced:
+        client.poll()
+        time.sleep(0.02)
+        for r in rig.others[n0:]:
+            client.on_message(r)
+        n0 = len(rig.others)
+    assert any(isinstance(r.msg, TimeSyncReply) for r in rig.others)
+    assert client.est.synced and abs(client.est.offset_ns) < 1e6  # same machine, same clock
+
+
+def test_garbage_on_every_port_is_counted_and_streaming_goes_on(rig):
+    cfg = rig.cfg
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    hs = int(cfg.headset.bind.rsplit(":", 1)[1])
+    ctrl = int(cfg.workstation.url.rsplit(":", 1)[1])
+    ex = int(cfg.headset.exumi_bind.rsplit(":", 1)[1])
+    for _ in range(20):
+        s.sendto(os.urandom(64), ("127.0.0.1", hs))
+        s.sendto(os.urandom(64), ("127.0.0.1", ctrl))
+        s.sendto(b"EE,Y,not,numbers", ("127.0.0.1", ex))
+    s.close()
+    t0 = time.monotonic_ns()
+    fs = rig.frames_after(t0, 10)
+    assert sum(1 for f in fs if f.missing == 0) >= 8
+    link = rig.edge.headset
+    assert wait_until(lambda: link.transport.stats.malformed >= 20 and link.stats.exumi_bad >= 20)
+    assert rig.edge.uplink.stats.malformed >= 20
