@@ -42,6 +42,8 @@ def test_missing_modality_beyond_tolerance_names_the_frames(tmp_path):
     assert "longest gap 0.30 s" in r.detail
     # within tolerance with a looser limit: 6/60 = 10 %
     assert evaluate(ep, FilterConfig(max_missing_fraction=0.15)).accepted
+    assert evaluate(ep, FilterConfig(missing_fraction={"head_image": 0.15})).accepted
+    assert not evaluate(ep, FilterConfig(missing_fraction={"wrist_image": 0.15})).accepted
     # a short gap on a modality not required is fine
     assert evaluate(ep, FilterConfig(required=["wrist_image", "wrist_pose"])).accepted
 

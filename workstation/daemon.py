@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import logging
 import select
+import socket
 import threading
 import time
+from collections import deque
 from dataclasses import replace
 from typing import Any
 
@@ -51,10 +53,18 @@ class WorkstationDaemon:
         self.started = False
         self._last_house = 0.0
         self._last_tasks = 0.0
+        # Replies produced off the main loop (finalising thread, guidance workers) are queued and sent
+        # (and logged) by the main loop, so the session log is in the order the loop acted in.
+        self._outq: deque[tuple[str, Any, bool]] = deque(maxlen=10_000)
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._loop_thread: threading.Thread | None = None
 
     # -- start / stop ---------------------------------------------------------------------------
     def start(self) -> None:
         cfg = self.cfg
+        self._loop_thread = threading.current_thread()
         self.store = Store(cfg.store_path, cfg.store)
         for rep in self.store.status.recovered:
             log.warning("recovered %s: %s", rep.episode_id, rep.note)
@@ -94,6 +104,7 @@ class WorkstationDaemon:
             return
         self.started = False
         self.recorder.close("shutdown")
+        self._flush_outq()
         for c in self.consumers:
             try:
                 c.stop()
@@ -107,6 +118,8 @@ class WorkstationDaemon:
             self.session_log.close()
         if self.store is not None:
             self.store.close()
+        self._wake_r.close()
+        self._wake_w.close()
 
     def run(self) -> int:
         self.svc.install_signal_handlers()
@@ -127,23 +140,30 @@ class WorkstationDaemon:
 
     # -- the loop -------------------------------------------------------------------------------
     def step(self, timeout: float = 0.05) -> int:
-        """One iteration: receive what is there (waiting up to ``timeout``), then housekeeping."""
+        """One iteration: receive what is there (waiting up to ``timeout``), send queued replies, then
+        housekeeping."""
         n = 0
-        fds = {}
+        fds: dict[int, Transport | None] = {self._wake_r.fileno(): None}
         for t in self.transports:
             try:
                 fds[t.fileno()] = t  # type: ignore[attr-defined]
             except (AttributeError, OSError):
                 pass
-        if fds:
-            try:
-                ready, _, _ = select.select(list(fds), [], [], timeout)
-            except InterruptedError:
-                ready = []
-            for fd in ready:
-                n += self._drain(fds[fd])
-        else:
-            time.sleep(timeout)
+        try:
+            ready, _, _ = select.select(list(fds), [], [], timeout)
+        except InterruptedError:
+            ready = []
+        for fd in ready:
+            t = fds[fd]
+            if t is None:
+                try:
+                    while self._wake_r.recv(4096):
+                        pass
+                except (BlockingIOError, OSError):
+                    pass
+            else:
+                n += self._drain(t)
+        self._flush_outq()
         self._housekeeping()
         return n
 
@@ -159,13 +179,23 @@ class WorkstationDaemon:
 
     def _handle(self, r: Any, t: Transport) -> None:
         env: Envelope = r.env
+        # Arrival: the kernel's receive stamp where the transport has one (a busy loop reading late
+        # must not look like a silent edge), as wall time for the log and monotonic for the recorder.
+        now_wall_ns, now_mono = time.time_ns(), time.monotonic_ns()
+        kt = getattr(r, "kernel_t_ns", None)
+        if kt:
+            wall_ns = min(int(kt), now_wall_ns)
+            mono = min(r.recv_t_ns, now_mono - (now_wall_ns - wall_ns))
+        else:
+            wall_ns, mono = now_wall_ns, r.recv_t_ns
+        wall = wall_ns / 1e9
         if self.sync_server.on_message(r):
-            self.ingest.handle(env, r.recv_t_ns, time.time(), r.addr, t)
+            self.ingest.handle(env, mono, wall, r.addr, t)
             return
         lk = self.ingest.links.get(env.sender)
         if lk is not None and lk.sync is not None and lk.sync.on_message(r):
             return
-        self.ingest.handle(env, r.recv_t_ns, time.time(), r.addr, t)
+        self.ingest.handle(env, mono, wall, r.addr, t)
         lk = self.ingest.links.get(env.sender)
         if lk is not None and lk.sync is None and self.cfg.ingest.clock_sync and r.addr is not None \
                 and env.sender != self.cfg.name:
@@ -202,7 +232,23 @@ class WorkstationDaemon:
 
     def send_to_rig(self, rig: str, msg: Any, bus: bool = True) -> bool:
         """Send ``msg`` to ``rig``'s edge (unicast, on the transport its frames arrive on), log it,
-        and publish it on the bus."""
+        and publish it on the bus. From another thread it is queued for the main loop."""
+        if self._loop_thread is not None and threading.current_thread() is not self._loop_thread \
+                and self.started:
+            self._outq.append((rig, msg, bus))
+            try:
+                self._wake_w.send(b"x")
+            except (BlockingIOError, OSError):
+                pass
+            return True
+        return self._send_now(rig, msg, bus)
+
+    def _flush_outq(self) -> None:
+        while self._outq:
+            rig, msg, bus = self._outq.popleft()
+            self._send_now(rig, msg, bus)
+
+    def _send_now(self, rig: str, msg: Any, bus: bool = True) -> bool:
         lk = self.ingest.links.get(rig)
         addr = self.reply_addr(rig)
         ok = False

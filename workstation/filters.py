@@ -46,8 +46,11 @@ class FilterConfig:
     # (1) missing modalities
     required: list[str] = field(default_factory=lambda: ["wrist_image", "head_image", "wrist_pose",
                                                          "head_pose", "gripper"])
-    max_missing_fraction: float = 0.05  # of frames, per modality (frames lost in transit count too)
+    max_missing_fraction: float = 0.05  # of frames, per modality (and of frames lost in transit)
     max_missing_gap_s: float = 0.5  # longest run without the modality
+    # per-modality fractions overriding the one above, e.g. {head_image = 0.3} for a headset whose
+    # camera runs slower than the wrist camera, so some frames have no head image close enough in time
+    missing_fraction: dict[str, float] = field(default_factory=dict)
     # (2) length
     min_frames: int = 20
     min_duration_s: float = 1.0
@@ -78,7 +81,7 @@ class FilterConfig:
             raise ValueError(f"unknown filter settings: {', '.join(sorted(unknown))} "
                              f"(known: {', '.join(sorted(known))})")
         cfg = cls(**d)
-        bad = [m for m in cfg.required if m not in MODALITIES]
+        bad = [m for m in [*cfg.required, *cfg.missing_fraction] if m not in MODALITIES]
         if bad:
             raise ValueError(f"unknown required modalities {bad}; known: {sorted(MODALITIES)}")
         bad = [v for v in cfg.image_views if v not in ("wrist", "head")]
@@ -295,11 +298,12 @@ def evaluate(ep: Episode, cfg: FilterConfig | None = None, metrics: ImageMetrics
             n_undec = int(undecodable[view].sum())
             absent = absent | undecodable[view]
         frac = int(absent.sum()) / n
+        limit = cfg.missing_fraction.get(name, cfg.max_missing_fraction)
         gap, where = _longest_gap_s(absent, t, period_s)
         summary[f"missing_{name}"] = round(frac, 4)
-        if frac > cfg.max_missing_fraction or gap > cfg.max_missing_gap_s:
+        if frac > limit or gap > cfg.max_missing_gap_s:
             frames, count = _listed(absent)
-            what = f"{name} absent in {frac:.1%} of frames (limit {cfg.max_missing_fraction:.1%})"
+            what = f"{name} absent in {frac:.1%} of frames (limit {limit:.1%})"
             if n_undec:
                 what += f", {n_undec} undecodable"
             what += f"; longest gap {gap:.2f} s (limit {cfg.max_missing_gap_s:g} s)"

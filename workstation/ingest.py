@@ -83,6 +83,9 @@ class Ingest:
         """Act on one accepted message. ``data``: its encoded bytes when the caller has them."""
         tname = env.type
         self.stats.by_type[tname] = self.stats.by_type.get(tname, 0) + 1
+        # Silence is judged at every message's arrival, live and in replay alike, so both see the
+        # same gaps and end the same episodes.
+        self.recorder.tick(recv_t_ns, wall_s)
         channel = channel_for(tname, self.prefix)
         if log_it and (self.session_log is not None or self.republish is not None):
             if data is None:

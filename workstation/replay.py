@@ -74,7 +74,6 @@ def replay(path: str | Path, cfg: WorkstationConfig, *, speed: float = 1.0, fast
                 time.sleep(wait)
         last_us = max(last_us, ts_us)
         now["ns"], now["wall"] = ts_us * 1000, ts_us / 1e6
-        recorder.tick(now["ns"], now["wall"])
         ingest.handle(env, now["ns"], now["wall"], log_it=False)
         res.messages += 1
         if progress is not None:
