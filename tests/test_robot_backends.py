@@ -3,8 +3,9 @@ adapter asks of its vendor SDK.
 
 The Flexiv RDK and ur_rtde talk to physical arms, so the adapters get recording stand-ins of those
 modules through their ``sdk=`` seam: the stand-ins keep the vendor's names, argument order and
-units (checked against the RDK headers and UMI's ur_rtde use) and echo commanded poses into the
-state, so the same contract runs against every backend.
+units (the signatures of the released bindings flexivrdk 1.9.4.1, 2.0 and 2.1.0 and ur_rtde 1.6.5,
+read by introspection) and echo commanded poses into the state, so the same contract runs against
+every backend.
 """
 
 from __future__ import annotations
@@ -29,11 +30,14 @@ S2 = math.sqrt(0.5)
 
 # --- stand-ins for the vendor SDKs ------------------------------------------------------------------
 class FakeFlexivSDK:
-    """``flexivrdk`` as far as the adapter uses it; ``v2=True`` gives the 2.x joint-group API."""
+    """``flexivrdk`` as far as the adapter uses it, in the API of ``version`` (1.9.4.1, 2.0 or 2.1.0)."""
 
-    def __init__(self, v2: bool = False, fault: bool = False, clears: bool = True, estop: bool = False,
+    def __init__(self, version: str = "1.9.4.1", fault: bool = False, clears: bool = True, estop: bool = False,
                  operational_after: int = 2) -> None:
         self.calls: list[tuple] = []
+        self.__version__ = version
+        v2 = not version.startswith("1.")
+        v21 = version.startswith("2.1")
         sdk = self
         self.Mode = types.SimpleNamespace(NRT_CARTESIAN_MOTION_FORCE="NRT_CARTESIAN_MOTION_FORCE", IDLE="IDLE")
         self.pose7 = [0.45, 0.0, 0.25, 0.0, 1.0, 0.0, 0.0]  # wxyz: tool down
@@ -62,8 +66,10 @@ class FakeFlexivSDK:
             q = [0.0, -0.7, 0.0, 1.57, 0.0, 0.7, 0.0]
 
         class Robot:
-            def __init__(self, *args):
-                sdk.calls.append(("Robot", args))
+            def __init__(self, serial, *whitelist):
+                if v21 and whitelist:
+                    raise TypeError("Robot(): incompatible constructor arguments")  # 2.1: (serial, verbose, lite)
+                sdk.calls.append(("Robot", (serial, *whitelist)))
                 self._polls = 0
                 self.mode = "IDLE"
 
@@ -79,8 +85,8 @@ class FakeFlexivSDK:
             def estop_released(self):
                 return not estop
 
-            def Enable(self):
-                sdk.calls.append(("Enable", ()))
+            def _enable(self):
+                sdk.calls.append(("ServoOn" if v21 else "Enable", ()))
 
             def operational(self):
                 self._polls += 1
@@ -91,6 +97,8 @@ class FakeFlexivSDK:
                 self.mode = mode
 
             def SetForceControlAxis(self, *args):
+                if len(args) != (2 if v2 else 1):
+                    raise TypeError("SetForceControlAxis(): incompatible function arguments")
                 sdk.calls.append(("SetForceControlAxis", args))
 
             def SendCartesianMotionForce(self, *args):
@@ -116,26 +124,41 @@ class FakeFlexivSDK:
             def all_stopped(self):
                 return True
 
+        if v21:
+            Robot.ServoOn = Robot._enable
+        else:
+            Robot.Enable = Robot._enable
+        ngroup = 1 if v21 else 0  # 2.1: the gripper's and tool's methods take the joint group first
+
+        def _args(name, args, n):
+            if len(args) != n + ngroup:
+                raise TypeError(f"{name}(): incompatible function arguments")
+            return args[ngroup:]
+
         class Gripper:
             def __init__(self, robot):
                 sdk.calls.append(("Gripper", ()))
 
-            def Enable(self, name):
-                sdk.calls.append(("Gripper.Enable", (name,)))
+            def Enable(self, *args):
+                sdk.calls.append(("Gripper.Enable", args))
+                _args("Enable", args, 1)
 
-            def Move(self, width, vel, force):
-                sdk.calls.append(("Gripper.Move", (width, vel, force)))
+            def Move(self, *args):
+                sdk.calls.append(("Gripper.Move", args))
+                width, _vel, _force = _args("Move", args, 3)
                 sdk.width = width
 
             def states(self):
-                return types.SimpleNamespace(width=sdk.width)
+                st = types.SimpleNamespace(width=sdk.width)
+                return {"ARMS": st} if v21 else st
 
         class Tool:
             def __init__(self, robot):
                 pass
 
-            def Switch(self, name):
-                sdk.calls.append(("Tool.Switch", (name,)))
+            def Switch(self, *args):
+                sdk.calls.append(("Tool.Switch", args))
+                _args("Switch", args, 1)
 
         self.Robot, self.Gripper, self.Tool = Robot, Gripper, Tool
 
@@ -179,9 +202,12 @@ class FakeRTDE:
                 fake.calls.append(("setTcp", args))
                 return True
 
-            def setPayload(self, *args):
-                fake.calls.append(("setPayload", args))
+            def setPayload(self, mass, cog):  # both required by the binding
+                fake.calls.append(("setPayload", (mass, cog)))
                 return True
+
+            def isProgramRunning(self):
+                return not fake.protective
 
         class Receive:
             def __init__(self, *args):
@@ -216,18 +242,19 @@ def _sim():
     return SimRobot()
 
 
-def _flexiv(v2=False):
-    return lambda: FlexivRobot({"serial": "Rizon4-062077", "gripper": "Flexiv-GN01"},
-                               sdk=FakeFlexivSDK(v2=v2), sleep=lambda s: None)
+def _flexiv(version):
+    return lambda: FlexivRobot({"serial": "Rizon4-062077", "gripper": "Flexiv-GN01", "tool": "Flexiv-GN01"},
+                               sdk=FakeFlexivSDK(version), sleep=lambda s: None)
 
 
 def _ur():
     return URRobot({"host": "192.168.1.10"}, sdk=FakeRTDE())
 
 
-@pytest.fixture(params=["sim", "flexiv-v1", "flexiv-v2", "ur"])
+@pytest.fixture(params=["sim", "flexiv-1.9", "flexiv-2.0", "flexiv-2.1", "ur"])
 def robot(request):
-    make = {"sim": _sim, "flexiv-v1": _flexiv(False), "flexiv-v2": _flexiv(True), "ur": _ur}[request.param]
+    make = {"sim": _sim, "flexiv-1.9": _flexiv("1.9.4.1"), "flexiv-2.0": _flexiv("2.0"),
+            "flexiv-2.1": _flexiv("2.1.0"), "ur": _ur}[request.param]
     return make()
 
 
@@ -372,17 +399,26 @@ def test_flexiv_v1_connect_sequence_and_command_units():
     assert sdk.names()[-1] == "Stop"
 
 
-def test_flexiv_v2_uses_joint_group_commands():
-    sdk = FakeFlexivSDK(v2=True)
-    r = FlexivRobot({"serial": "Rizon4-1"}, sdk=sdk, sleep=lambda s: None)
+@pytest.mark.parametrize("version", ["2.0", "2.1.0"])
+def test_flexiv_v2_uses_joint_group_commands(version):
+    sdk = FakeFlexivSDK(version)
+    r = FlexivRobot({"serial": "Rizon4-1", "network_interfaces": ["192.168.2.100"], "gripper": "Flexiv-GN01"},
+                    sdk=sdk, sleep=lambda s: None)
     with r:
         assert r.api == 2
+        # 2.1 has no NIC whitelist and calls Enable ServoOn
+        assert sdk.calls[0] == (("Robot", ("Rizon4-1", ["192.168.2.100"])) if version == "2.0"
+                                else ("Robot", ("Rizon4-1",)))
+        assert ("ServoOn" if version == "2.1.0" else "Enable") in sdk.names()
         assert sdk.last("SetForceControlAxis") == ("ARMS", [False] * 6)
-        r.send_target(Pose((0.5, 0.0, 0.3), (1.0, 0.0, 0.0, 0.0)), 0.0)
+        r.send_target(Pose((0.5, 0.0, 0.3), (1.0, 0.0, 0.0, 0.0)), 0.03)
         (cmds,) = sdk.last("SendCartesianMotionForce")
         assert cmds == {"ARMS": sdk.NrtCartesianCmd([0.5, 0.0, 0.3, 0.0, 1.0, 0.0, 0.0], [0.0] * 6, [0.0] * 6,
                                                     0.25, 1.0, 1.0, 3.0)}
-        assert "Gripper.Move" not in sdk.names()  # no gripper configured
+        group = ("ARMS",) if version == "2.1.0" else ()
+        assert sdk.last("Gripper.Enable") == (*group, "Flexiv-GN01")
+        assert sdk.last("Gripper.Move") == (*group, 0.03, 0.1, 20.0)
+        assert r.get_state().gripper_width_m == 0.03
 
 
 def test_flexiv_gripper_commands_are_deadbanded_and_rate_limited():

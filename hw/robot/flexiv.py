@@ -1,20 +1,29 @@
 """Flexiv arms (the paper's Rizon 4 with a Grav gripper) through the Flexiv RDK Python package
 ``flexivrdk``, in non-real-time Cartesian motion-force mode with pure motion control.
 
-Checked against the RDK's own headers and examples (flexivrobotics/flexiv_rdk v1.x and v2.0):
+Checked against the RDK's headers and examples (flexivrobotics/flexiv_rdk v1.9.1, v2.0) and the
+signatures of the released Python bindings (flexivrdk 1.9.4.1 and 2.1.0, introspected):
 
-- ``Robot(serial, network_interface_whitelist)``; ``fault()``/``ClearFault()``; ``Enable()``;
-  ``operational()``; ``estop_released()``; ``SwitchMode(Mode.NRT_CARTESIAN_MOTION_FORCE)``;
-  ``SetForceControlAxis([False]*6)`` (pure motion); ``Stop()`` (stops and goes to IDLE mode).
+- ``fault()``/``ClearFault()``; ``operational()``; ``estop_released()``;
+  ``SwitchMode(Mode.NRT_CARTESIAN_MOTION_FORCE)``; ``SetForceControlAxis`` all False (pure motion
+  control); ``Stop()`` (stops and goes to IDLE mode, so streaming re-enters NRT mode afterwards).
 - Poses are ``[x, y, z, qw, qx, qy, qz]`` in metres, scalar-first quaternion, world (base) frame,
-  for both ``states().tcp_pose`` and ``SendCartesianMotionForce``. NRT commands go at 1..100 Hz.
-- v1.x: ``SendCartesianMotionForce(pose, wrench, velocity, max_linear_vel, max_angular_vel,
-  max_linear_acc, max_angular_acc)``, ``states()`` is one ``RobotStates``.
-- v2.0 adds joint groups: ``SendCartesianMotionForce({group: NrtCartesianCmd(pose, wrench, twist,
-  max_linear_vel, ...)})``, ``states()[group]``, ``SetForceControlAxis(group, axes)``. The adapter
-  picks the generation from the installed package (``NrtCartesianCmd`` exists only in 2.x).
-- ``Gripper(robot)``; ``Enable(name)`` with the device name from Flexiv Elements;
-  ``Move(width_m, velocity_m_s, force_limit_n)``; ``states().width``; ``Tool(robot).Switch(name)``.
+  for both ``states().tcp_pose`` and the Cartesian commands. NRT commands go at 1..100 Hz.
+- 1.x: ``Robot(serial, network_interface_whitelist)``, ``Enable()``,
+  ``SendCartesianMotionForce(pose, wrench, velocity, max_linear_vel, max_angular_vel,
+  max_linear_acc, max_angular_acc)``, ``states()`` one ``RobotStates``, ``stopped()``;
+  ``Gripper(robot).Enable(name)``, ``Move(width_m, velocity_m_s, force_limit_n)``,
+  ``states().width``; ``Tool(robot).Switch(name)``.
+- 2.0 adds joint groups (``flexivrdk.JointGroup``): ``SendCartesianMotionForce({group:
+  NrtCartesianCmd(pose, wrench, twist, max_linear_vel, max_angular_vel, max_linear_acc,
+  max_angular_acc)})``, ``states()[group]``, ``SetForceControlAxis(group, axes)``, ``all_stopped()``.
+- 2.1 drops the NIC whitelist (``Robot(serial, verbose, lite)``), renames ``Enable`` to
+  ``ServoOn``, and gives the gripper and tool a group: ``Gripper.Enable(group, name)``,
+  ``Move(group, width, velocity, force)``, ``states()[group]``, ``Tool.Switch(group, name)``.
+
+The adapter picks these from the installed package (``JointGroup``, ``__version__``, ``ServoOn``).
+Note: flexivrdk wheels exist for Python 3.10, 3.12 and 3.13 (not 3.11): run the bridge of a Flexiv
+rig in a 3.12 environment.
 
 The vendor module is imported on ``connect`` (or passed in as ``sdk``), so configuration can be
 checked on a machine without the RDK, and tests can hand in a recording stand-in for the hardware.
@@ -76,6 +85,16 @@ class FlexivConfig(RobotConfig):
         check_range("gripper_hz", self.gripper_hz, 0.1, 100.0, "Hz")
 
 
+def _version(text: str) -> tuple[int, ...]:
+    out = []
+    for part in str(text).split("."):
+        digits = "".join(c for c in part if c.isdigit())
+        if not digits:
+            break
+        out.append(int(digits))
+    return tuple(out) or (0,)
+
+
 def load_sdk() -> Any:
     try:
         return importlib.import_module("flexivrdk")
@@ -99,6 +118,8 @@ class FlexivRobot(Robot):
         self.robot: Any = None
         self.gripper: Any = None
         self.api = 0  # RDK generation, 1 or 2
+        self.version: tuple[int, ...] = ()
+        self.device_groups = False  # 2.1+: the gripper and tool take a joint group too
         self.group: Any = None
         self.streaming = False
         self._g_sent: float | None = None
@@ -108,9 +129,16 @@ class FlexivRobot(Robot):
     def _connect(self) -> None:
         cfg: FlexivConfig = self.config  # type: ignore[assignment]
         sdk = self.sdk = self._sdk if self._sdk is not None else load_sdk()
-        self.api = 2 if hasattr(sdk, "NrtCartesianCmd") else 1
+        self.api = 2 if hasattr(sdk, "JointGroup") else 1
+        self.version = _version(getattr(sdk, "__version__", ""))
+        self.device_groups = self.api == 2 and self.version >= (2, 1)
+        whitelist_ok = self.version < (2, 1)
+        log.info("flexiv: flexivrdk %s (API generation %d)", getattr(sdk, "__version__", "?"), self.api)
+        if cfg.network_interfaces and not whitelist_ok:
+            log.warning("flexiv: network_interfaces is not supported by flexivrdk %s; ignored",
+                        getattr(sdk, "__version__", "?"))
         try:
-            robot = sdk.Robot(cfg.serial, list(cfg.network_interfaces)) if cfg.network_interfaces \
+            robot = sdk.Robot(cfg.serial, list(cfg.network_interfaces)) if cfg.network_interfaces and whitelist_ok \
                 else sdk.Robot(cfg.serial)
         except Exception as e:
             raise RobotError(f"cannot connect to Flexiv robot {cfg.serial!r}: {e}") from e
@@ -129,7 +157,7 @@ class FlexivRobot(Robot):
             log.warning("flexiv: robot reports a fault, trying ClearFault()")
             if not robot.ClearFault():
                 raise RobotError("the Flexiv robot has a fault that ClearFault() could not clear")
-        robot.Enable()
+        (robot.ServoOn if hasattr(robot, "ServoOn") else robot.Enable)()  # renamed in 2.1
         deadline = time.monotonic() + cfg.connect_timeout_s
         while not robot.operational():
             if time.monotonic() > deadline:
@@ -137,10 +165,14 @@ class FlexivRobot(Robot):
                                  "after Enable() (E-stop, enabling button, or a fault?)")
             self._sleep(0.05)
         if cfg.tool:
-            sdk.Tool(robot).Switch(cfg.tool)
+            tool = sdk.Tool(robot)
+            tool.Switch(self.group, cfg.tool) if self.device_groups else tool.Switch(cfg.tool)
         if cfg.gripper:
             self.gripper = sdk.Gripper(robot)
-            self.gripper.Enable(cfg.gripper)
+            if self.device_groups:
+                self.gripper.Enable(self.group, cfg.gripper)
+            else:
+                self.gripper.Enable(cfg.gripper)
         self._start_streaming()
 
     def _disconnect(self) -> None:
@@ -196,7 +228,10 @@ class FlexivRobot(Robot):
             return
         if now - self._g_sent_t < 1e9 / cfg.gripper_hz:
             return  # the Grav takes commands at a modest rate; the next setpoint will carry the change
-        self.gripper.Move(w, cfg.gripper_velocity_m_s, cfg.gripper_force_n)
+        if self.device_groups:
+            self.gripper.Move(self.group, w, cfg.gripper_velocity_m_s, cfg.gripper_force_n)
+        else:
+            self.gripper.Move(w, cfg.gripper_velocity_m_s, cfg.gripper_force_n)
         self._g_sent, self._g_sent_t = w, now
 
     def _stop(self) -> None:
@@ -215,7 +250,10 @@ class FlexivRobot(Robot):
                 st = st[self.group]
             pose = flexiv_to_pose(st.tcp_pose)
             joints = tuple(float(x) for x in st.q)
-            width = float(self.gripper.states().width) if self.gripper is not None else 0.0
+            width = 0.0
+            if self.gripper is not None:
+                gs = self.gripper.states()
+                width = float((gs[self.group] if self.device_groups else gs).width)
             faults = []
             if robot.fault():
                 faults.append("robot_fault")

@@ -1,6 +1,8 @@
 """Universal Robots arms through ur_rtde (``pip install ur-rtde``; modules ``rtde_control`` and
 ``rtde_receive``), streaming ``servoL`` the way UMI's RTDE controller does.
 
+Names and argument order checked against the ur_rtde 1.6.5 bindings (introspected) and UMI's use:
+
 - ``RTDEControlInterface(host, frequency)``: ``servoL(pose, speed, acceleration, time,
   lookahead_time, gain) -> bool`` with ``pose = [x, y, z, rx, ry, rz]`` (metres, rotation vector in
   radians, base frame); ``time`` is the period the command controls the robot for (one bridge
@@ -130,9 +132,8 @@ class URRobot(Robot):
         if cfg.tcp_offset:
             self._check(self.ctrl.setTcp(list(cfg.tcp_offset)), "setTcp")
         if cfg.payload_kg >= 0:
-            ok = self.ctrl.setPayload(cfg.payload_kg, list(cfg.payload_cog)) if cfg.payload_cog \
-                else self.ctrl.setPayload(cfg.payload_kg)
-            self._check(ok, "setPayload")
+            # the binding requires both arguments; an empty COG list means "the controller's default"
+            self._check(self.ctrl.setPayload(cfg.payload_kg, list(cfg.payload_cog)), "setPayload")
         if cfg.gripper == "robotiq":
             self.gripper = RobotiqGripper(RobotiqConfig(
                 host=cfg.gripper_host or cfg.host, port=cfg.gripper_port, open_pos=cfg.gripper_open_pos,
@@ -210,6 +211,8 @@ class URRobot(Robot):
                 faults.append("protective_stop")
             if self.recv.isEmergencyStopped():
                 faults.append("emergency_stop")
+            if self.streaming and not self.ctrl.isProgramRunning():
+                faults.append("control_script_stopped")  # e.g. after a protective stop or a pendant stop
         except Exception as e:
             raise RobotError(f"ur: cannot read the robot state: {e}") from e
         now = self.clock_ns()

@@ -180,6 +180,7 @@ class RobotBridge:
         self.last_seq = 0
         self.watchdog_tripped = False
         self.stopped_at_ns = 0  # when the robot was last told to stop (watchdog, stop, estop)
+        self.held_at_ns = 0  # when the watchdog last switched to holding
         self.setpoint: Setpoint | None = None  # the last setpoint sent (or the measured pose when idle)
         self.traj: Trajectory | None = None
         self.last_cmd_ns = 0  # receive time of the last accepted command
@@ -460,6 +461,7 @@ class RobotBridge:
             return
         if self.mode == "tracking" and (since > int(cfg.hold_after_s * 1e9) or past_deadline > 0):
             self.counters.watchdog_holds += 1
+            self.held_at_ns = now
             self.traj = Trajectory(now, self.setpoint) if self.setpoint is not None else None
             self.mode = "holding"
 

@@ -1,0 +1,271 @@
+"""Deployment benchmarks (issue 8): what the robot bridge adds between the policy runner and the arm.
+
+    .venv/bin/python benchmarks/deploy.py                 # memq (in-process LCM)
+    scripts/netns .venv/bin/python benchmarks/deploy.py   # also LCM udpm inside the private namespace
+    .venv/bin/python benchmarks/deploy.py --quick         # fewer trials
+    .venv/bin/python benchmarks/deploy.py --only watchdog
+
+Figures, one function each (``FIGURES``), each returning a dict stored under its name in
+benchmarks/results/deploy.json (figures not run keep their previous entry, so other parts of the
+deployment add theirs the same way):
+
+- ``watchdog``: when the runner stops sending (10 Hz commands), how long until the bridge holds and
+  until it stops the simulated arm, measured from the last command's send time; the requirement is
+  two command periods + 50 ms (250 ms). Also checks the arm really stops (drift after the stop).
+- ``latency``: runner ``send`` of a RobotCommand -> the bridge's first ``send_target`` to the robot
+  carrying that command's trajectory; split into the bus (send -> receive, the baseline measured side
+  by side on the same messages) and the bridge (receive -> setpoint: validation, clipping and the
+  wait for the next control cycle), with the per-command processing time in the bridge.
+- ``bridge_loop``: the bridge's own control-loop period at 100 Hz (jitter p99).
+
+The bridge runs in a thread of this process driving the simulated world's arm, as in the tests; the
+bus is real LCM (memq in-process, or udpm multicast on loopback inside the namespace).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import lcm
+import numpy as np
+
+from egoguide.hw.robot.sim import SimRobot
+from egoguide.protocol import channels
+from egoguide.protocol.messages import RobotCommand, RobotTarget
+from egoguide.protocol.transport.lcm import LcmTransport
+from egoguide.protocol.types import Pose
+from egoguide.workstation.deploy.bridge import BridgeConfig, RobotBridge
+
+RESULTS = Path(__file__).resolve().parent / "results" / "deploy.json"
+KEY = bytes(range(32))
+PERIOD_S = 0.1  # the policy runner's 10 Hz
+MS = 1e6
+
+
+def pct(xs: list[float] | np.ndarray, q: float) -> float:
+    return float(np.percentile(np.asarray(xs, dtype=float), q)) if len(xs) else float("nan")
+
+
+def summary(xs: list[float]) -> dict[str, float]:
+    return {"n": len(xs), "p50": pct(xs, 50), "p99": pct(xs, 99), "max": float(max(xs)) if xs else float("nan"),
+            "mean": float(np.mean(xs)) if xs else float("nan")}
+
+
+class Harness:
+    """A keyed bridge (sim robot, 100 Hz) in a thread, and a runner transport, on one LCM URL."""
+
+    def __init__(self, url: str, config: BridgeConfig | None = None) -> None:
+        shared = lcm.LCM(url) if url.startswith("memq") else None
+        self.bt = LcmTransport(url, lc=shared, key=KEY, sender="robot-bridge", clock="bridge",
+                               subscribe=re.escape(channels.ROBOT_COMMAND))
+        self.rt = LcmTransport(url, lc=shared, key=KEY, sender="policy-runner", clock="bridge",
+                               subscribe=None)
+        self.robot = SimRobot({"control_hz": 100.0, "cameras": []})
+        self.bridge = RobotBridge(self.robot, self.bt, config or BridgeConfig(), keyed=True)
+        self.bridge.start()
+        self.q = self.robot.get_state().tcp_pose.orientation
+        self.seq = 0
+        self._stop = False
+        self.thread = threading.Thread(target=self.bridge.run, kwargs={"should_stop": lambda: self._stop},
+                                       daemon=True)
+
+    def __enter__(self) -> Harness:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop = True
+        self.thread.join(5)
+        self.bridge.close()
+        self.bt.close()
+        self.rt.close()
+
+    def send_chunk(self, start: np.ndarray, step: np.ndarray, k0: int, horizon: int = 4) -> int:
+        """One runner step: ``horizon`` targets PERIOD_S apart along ``step``. Returns the send time."""
+        now = time.monotonic_ns()
+        self.seq += 1
+        tg = [RobotTarget(now + int((i + 1) * PERIOD_S * 1e9), Pose(tuple(start + step * (k0 + i + 1)), self.q), 0.04)
+              for i in range(horizon)]
+        self.rt.send(RobotCommand(self.seq, tg, now + int(3 * PERIOD_S * 1e9)))
+        return now
+
+    def pos(self) -> np.ndarray:
+        return np.array(self.robot.get_state().tcp_pose.position)
+
+
+# -- figures ---------------------------------------------------------------------------------------------
+def fig_watchdog(url: str, trials: int) -> dict[str, Any]:
+    hold_ms, stop_ms, drift_mm, stop_after_recv_ms = [], [], [], []
+    with Harness(url) as h:
+        b = h.bridge
+        for trial in range(trials):
+            start = h.pos()
+            step = np.array([0.002, 0.001 * (1 if trial % 2 else -1), 0.0])
+            last = 0
+            for k in range(5):
+                last = h.send_chunk(start, step, k)
+                time.sleep(PERIOD_S)
+            end = time.monotonic() + 2.0
+            while b.mode != "stopped" and time.monotonic() < end:
+                time.sleep(0.001)
+            if b.mode != "stopped":
+                raise RuntimeError(f"trial {trial}: the watchdog did not stop the arm: {b.status_line()}")
+            hold_ms.append((b.held_at_ns - last) / MS)
+            stop_ms.append((b.stopped_at_ns - last) / MS)
+            stop_after_recv_ms.append((b.stopped_at_ns - b.last_cmd_ns) / MS)
+            a = h.pos()
+            time.sleep(0.05)
+            drift_mm.append(float(np.linalg.norm(h.pos() - a)) * 1e3)
+    bound = 2 * PERIOD_S * 1e3 + 50
+    return {
+        "trials": trials, "command_period_ms": PERIOD_S * 1e3, "bound_ms": bound,
+        "hold_after_ms": BridgeConfig().hold_after_s * 1e3, "stop_after_ms": BridgeConfig().stop_after_s * 1e3,
+        "hold_from_last_send_ms": summary(hold_ms), "stop_from_last_send_ms": summary(stop_ms),
+        "stop_from_last_receive_ms": summary(stop_after_recv_ms),
+        "within_bound": sum(x <= bound for x in stop_ms), "drift_after_stop_mm_max": max(drift_mm),
+    }
+
+
+def fig_latency(url: str, commands: int) -> dict[str, Any]:
+    bus_ms, total_ms, handle_us = [], [], []
+    with Harness(url, BridgeConfig(hold_after_s=1.0, stop_after_s=1.2)) as h:
+        b = h.bridge
+        sent: dict[int, int] = {}
+        first_setpoint: dict[int, int] = {}
+        received: dict[int, int] = {}
+
+        def on_setpoint(now: int, sp: Any) -> None:  # runs in the bridge thread, per send_target
+            first_setpoint.setdefault(b.last_seq, now)
+
+        b.on_setpoint = on_setpoint
+        inner = b.handle
+
+        def timed_handle(r: Any, now_ns: int | None = None) -> bool:
+            t0 = time.perf_counter_ns()
+            ok = inner(r, now_ns)
+            handle_us.append((time.perf_counter_ns() - t0) / 1e3)
+            if ok:
+                received[r.msg.seq] = r.recv_t_ns
+            return ok
+
+        b.handle = timed_handle  # type: ignore[method-assign]
+        start = h.pos()
+        for k in range(commands):
+            step = np.array([0.001 * (1 if (k // 20) % 2 == 0 else -1), 0.0, 0.0])
+            t = h.send_chunk(start, step, k % 20)
+            sent[h.seq] = t
+            time.sleep(PERIOD_S)
+        time.sleep(0.05)
+        for seq, t in sent.items():
+            if seq in received and seq in first_setpoint:
+                bus_ms.append((received[seq] - t) / MS)
+                total_ms.append((first_setpoint[seq] - t) / MS)
+        refused = b.refused_total()
+    bridge_ms = [a - c for a, c in zip(total_ms, bus_ms, strict=True)]
+    return {
+        "commands": commands, "matched": len(total_ms), "refused": refused, "control_hz": 100.0,
+        "bus_send_to_receive_ms": summary(bus_ms), "bridge_receive_to_setpoint_ms": summary(bridge_ms),
+        "send_to_setpoint_ms": summary(total_ms), "handle_us": summary(handle_us),
+        "ratio_total_to_bus_p50": (pct(total_ms, 50) / pct(bus_ms, 50)) if bus_ms else float("nan"),
+    }
+
+
+def fig_bridge_loop(url: str, seconds: float) -> dict[str, Any]:
+    with Harness(url, BridgeConfig(hold_after_s=1.0, stop_after_s=1.2)) as h:
+        b = h.bridge
+        starts: list[int] = []
+        inner = b.step
+
+        def timed_step(now_ns: int | None = None) -> None:
+            starts.append(time.monotonic_ns() if now_ns is None else now_ns)
+            inner(now_ns)
+
+        b.step = timed_step  # type: ignore[method-assign]
+        start = h.pos()
+        t_end = time.monotonic() + seconds
+        k = 0
+        while time.monotonic() < t_end:  # keep it tracking, as in deployment
+            h.send_chunk(start, np.array([0.0005 * (1 if (k // 20) % 2 == 0 else -1), 0.0, 0.0]), k % 20)
+            k += 1
+            time.sleep(PERIOD_S)
+    periods = np.diff(np.array(starts)) / MS
+    periods = periods[5:]  # skip the start-up
+    err = np.abs(periods - 10.0)
+    return {"control_hz": 100.0, "cycles": int(len(periods)), "period_ms": summary(list(periods)),
+            "abs_error_ms": summary(list(err)), "overruns": b.counters.overruns}
+
+
+# name -> (function(url, n), trials (full, quick), what it reports)
+FIGURES: dict[str, tuple[Callable[[str, Any], dict[str, Any]], tuple[Any, Any]]] = {
+    "watchdog": (fig_watchdog, (20, 5)),
+    "latency": (fig_latency, (150, 40)),
+    "bridge_loop": (fig_bridge_loop, (10.0, 3.0)),
+}
+
+
+def transports() -> list[str]:
+    urls = ["memq://"]
+    if os.environ.get("EGOGUIDE_IN_NETNS") == "1":
+        urls.append(f"udpm://239.255.76.67:{7700 + os.getpid() % 200}?ttl=0")
+    return urls
+
+
+def table(results: dict[str, Any]) -> str:
+    rows = [("figure", "transport", "metric", "p50", "p99", "max")]
+    for fig, per in results.items():
+        if not isinstance(per, dict):
+            continue
+        for tname, r in per.items():
+            if not isinstance(r, dict):
+                continue
+            for metric, v in r.items():
+                if isinstance(v, dict) and "p50" in v:
+                    unit = "us" if metric.endswith("_us") else "ms"
+                    rows.append((fig, tname, metric, f"{v['p50']:.2f} {unit}", f"{v['p99']:.2f} {unit}",
+                                 f"{v['max']:.2f} {unit}"))
+    w = [max(len(r[i]) for r in rows) for i in range(6)]
+    return "\n".join("  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer trials")
+    ap.add_argument("--only", choices=sorted(FIGURES), action="append", help="run only these figures")
+    ap.add_argument("--out", default=str(RESULTS))
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    previous: dict[str, Any] = json.loads(out.read_text()) if out.exists() else {}
+    results: dict[str, Any] = {}
+    for name in args.only or list(FIGURES):
+        fn, (full, quick) = FIGURES[name]
+        results[name] = {}
+        for url in transports():
+            tname = url.split("://")[0]
+            print(f"[deploy] {name} over {tname} ...", file=sys.stderr, flush=True)
+            results[name][tname] = fn(url, quick if args.quick else full)
+    print(table(results))
+    w = results.get("watchdog", {})
+    for tname, r in w.items():
+        print(f"watchdog/{tname}: stopped within {r['bound_ms']:.0f} ms of the last command in "
+              f"{r['within_bound']}/{r['trials']} trials; drift after stop {r['drift_after_stop_mm_max']:.3f} mm")
+    merged = {**previous.get("figures", {}), **results}
+    doc = {"benchmark": "deploy", "quick": args.quick, "host": platform.node(), "python": platform.python_version(),
+           "cpu_count": os.cpu_count(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "figures": merged}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(doc, indent=1))
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
