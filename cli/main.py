@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "workstation": ("egoguide.workstation.cli", "the workstation daemon: ingest, record, filter, store"),
     "dataset": ("egoguide.workstation.cli", "dataset tools: list, stats, filter, export (LeRobot), verify"),
     "replay": ("egoguide.workstation.cli", "feed a session log through the real recording pipeline"),
+    "guidance": ("egoguide.workstation.guidance.cli", "guidance encoders and memories: check, inspect, rebuild"),
 }
 
 

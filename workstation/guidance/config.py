@@ -75,7 +75,9 @@ class GuidanceConfig:
     # recorder already downsampled to its filters.memory_rate_hz (also 2 Hz): keep the two equal
     memory_rate_hz: float = 2.0
     scope: str = "task"  # task: one memory per task, kept across sessions | session: reset per session
-    memory_dir: str = ""  # where memories are saved ("" = in memory only)
+    memory_dir: str = ""  # where memories are saved ("": next to the store when the daemon hosts it)
+    persist: bool = True  # False: keep memories in RAM only
+    sync_on_start: bool = True  # the daemon's service adds accepted episodes the memory lacks at start
     # --- live loop ---
     rate_hz: float = 10.0  # scoring rate per rig (the paper runs at 2 Hz)
     max_frame_age_s: float = 0.5  # a frame older than this when its turn comes is dropped, not scored

@@ -350,7 +350,8 @@ class GuidanceEngine:
             e.label = lab
         if len(set(labels)) != len(labels):
             raise ValueError(f"encoder labels must be unique: {labels}")
-        self.memory_dir = Path(self.config.memory_dir) if self.config.memory_dir else None
+        self.memory_dir = (Path(self.config.memory_dir) if self.config.memory_dir and self.config.persist
+                           else None)
         self._tasks: dict[tuple[str, str], TaskMemories] = {}
         self._lock = threading.Lock()
         self.undecodable = 0

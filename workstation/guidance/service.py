@@ -26,6 +26,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -58,6 +59,7 @@ class ServiceStats:
     episodes_dropped: int = 0  # queue full
     episodes_failed: int = 0
     start_novelty_written: int = 0
+    episodes_synced: int = 0  # accepted episodes from the store added at start
 
 
 @dataclass
@@ -100,13 +102,23 @@ class GuidanceService(FrameConsumer):
     def start(self, ctx: ConsumerContext | None = None) -> None:
         if ctx is not None:
             self.ctx = ctx
+            # The context names no session; the recorder behind recorder_state does (scope = "session").
+            rec = getattr(ctx.recorder_state, "__self__", None)
+            if not self.session and isinstance(getattr(rec, "session", None), str):
+                self.session = rec.session
+            root = getattr(ctx.store, "root", None)
+            if self.engine.memory_dir is None and self.config.persist and root is not None \
+                    and not self.engine.loaded():
+                self.engine.memory_dir = Path(root).parent / "guidance"
+            if self.config.sync_on_start and root is not None:
+                self._episodes.put(_SYNC)
         self._stopped = False
         self._threads = [threading.Thread(target=self._score_loop, name="guidance-score", daemon=True),
                          threading.Thread(target=self._memory_loop, name="guidance-memory", daemon=True)]
         for t in self._threads:
             t.start()
-        log.info("guidance running at up to %.3g Hz per rig; %s", self.config.rate_hz,
-                 self.engine.describe_encoders())
+        log.info("guidance running at up to %.3g Hz per rig; encoders: %s; memories in %s",
+                 self.config.rate_hz, self.engine.describe_encoders(), self.engine.memory_dir or "RAM only")
 
     def stop(self) -> None:
         with self._cv:
@@ -324,12 +336,38 @@ class GuidanceService(FrameConsumer):
             log.exception("guidance: could not write start novelty of %s", episode_id)
 
     # -- memory thread ------------------------------------------------------------------------------
+    def _sync_from_store(self) -> None:
+        store = self.ctx.store if self.ctx is not None else None
+        if store is None:
+            return
+        session = self.session if self.config.scope == "session" else None
+        added = 0
+        for row in store.catalog.episodes(accepted=True, session=session):
+            if self._stopped:
+                return
+            if self.engine.has_episode(row.task, row.id, row.session or ""):
+                continue
+            try:
+                with store.load_episode(row.id) as ep:
+                    data = _copy_episode(ep.downsample(self.config.memory_rate_hz), self.config.views)
+                rep = self.engine.commit(self.engine.prepare_episode(data, rate_hz=0.0))
+                added += 0 if rep.skipped else 1
+            except Exception:  # noqa: BLE001 - a damaged episode is skipped, the rest still go in
+                self.stats.episodes_failed += 1
+                log.exception("guidance: could not add stored episode %s", row.id)
+        self.stats.episodes_synced += added
+        if added:
+            log.info("guidance: added %d accepted episode(s) from the store that the memory lacked", added)
+
     def _memory_loop(self) -> None:
         while True:
             ep = self._episodes.get()
             try:
                 if ep is None:
                     return
+                if ep is _SYNC:
+                    self._sync_from_store()
+                    continue
                 # Episodes from the recorder are already downsampled (FilterConfig.memory_rate_hz).
                 if self.engine.has_episode(ep.task, ep.id, ep.session):
                     self.stats.episodes_skipped += 1
@@ -348,6 +386,9 @@ class GuidanceService(FrameConsumer):
                 log.exception("guidance: adding episode %s failed", getattr(ep, "id", "?"))
             finally:
                 self._episodes.task_done()
+
+
+_SYNC: Any = object()  # memory-thread job: add the store's accepted episodes the memories lack
 
 
 def _clip(v: float | None) -> float | None:
