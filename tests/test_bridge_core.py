@@ -346,3 +346,31 @@ def test_status_reaches_the_notify_socket(rig, tmp_path):
     assert "WATCHDOG=1" in lines
     assert any(x.startswith("STATUS=idle") and "1 refused" in x and "unauth 1" in x for x in lines), lines
     sock.close()
+
+
+class FaultReportingSim(SimRobot):
+    """The simulated arm whose controller reports a fault in its state (an E-stop press) on demand."""
+
+    fault: tuple[str, ...] = ()
+
+    def _get_state(self):
+        import dataclasses
+
+        return dataclasses.replace(super()._get_state(), faults=self.fault)
+
+
+def test_a_fault_in_the_robot_state_stops_streaming_until_reset(rig):
+    robot = FaultReportingSim()
+    r = rig(robot=robot)
+    p0 = r.pos()
+    r.track([p0 + [0.01 * k, 0, 0] for k in range(1, 5)], deadline_s=1.0)
+    r.wait(lambda: r.bridge.mode == "tracking", what="tracking")
+    robot.fault = ("estop_pressed",)
+    r.wait(lambda: r.bridge.mode == "fault", what="the fault")
+    assert robot.stopped
+    r.send(r.command(mode="reset"))  # still pressed: reset is refused
+    time.sleep(0.1)
+    assert r.bridge.mode == "fault" and any("still reports estop_pressed" in f for f in r.bridge.faults)
+    robot.fault = ()
+    r.send(r.command(mode="reset"))
+    r.wait(lambda: r.bridge.mode == "idle", what="reset after release")

@@ -259,7 +259,7 @@ class FlexivRobot(Robot):
                 faults.append("robot_fault")
             if hasattr(robot, "estop_released") and not robot.estop_released():
                 faults.append("estop_pressed")
-            if not robot.operational():
+            if self.streaming and not robot.operational():  # after Stop() it may legitimately not be
                 faults.append("not_operational")
             # v2 returns a per-group map from stopped(); all_stopped() is its one-flag form
             moving = not (robot.all_stopped() if self.api == 2 else robot.stopped())

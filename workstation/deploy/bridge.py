@@ -139,6 +139,11 @@ class Trajectory:
         return Setpoint(p, q, (1 - u) * a.g + u * b.g)
 
 
+def arm_faults(state: ArmState) -> list[str]:
+    """The faults of the arm itself (gripper read errors are reported, not acted on)."""
+    return [f for f in state.faults if not f.startswith("gripper")]
+
+
 def setpoint_of(state: ArmState) -> Setpoint:
     return Setpoint.of(state.tcp_pose.position, state.tcp_pose.orientation, state.gripper_width_m)
 
@@ -410,6 +415,8 @@ class RobotBridge:
         self.traj = None
         self.controller = None
         self.mode = "idle"
+        if arm_faults(st):
+            self._fault("reset refused: the robot still reports " + ", ".join(arm_faults(st)))
 
     def _stale(self, now: int) -> bool:
         return now - self.last_cmd_ns > int(self.config.hold_after_s * 1e9) or now > self.last_deadline_ns
@@ -478,6 +485,10 @@ class RobotBridge:
             if self.mode != "fault":
                 self._fault(f"state read failed: {e}")
             s = self.state
+        if s is not None and arm_faults(s) and self.mode not in ("fault", "estop"):
+            # An E-stop press, a protective stop or a controller fault seen in the state: stop
+            # streaming until someone has looked at it and sent reset.
+            self._fault("robot reports " + ", ".join(arm_faults(s)))
         faults = list(self.faults)
         if self.watchdog_tripped:
             faults.append("watchdog")
