@@ -39,6 +39,7 @@ import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -77,8 +78,8 @@ class ExportConfig:
     robot_type: str = "egoguide_umi"
     image_size: tuple[int, int] | None = None  # (width, height); None = the first episode's
     chunks_size: int = DEFAULT_CHUNK_SIZE
-    data_files_size_in_mb: int = DEFAULT_DATA_FILE_SIZE_IN_MB
-    video_files_size_in_mb: int = DEFAULT_VIDEO_FILE_SIZE_IN_MB
+    data_files_size_in_mb: float = DEFAULT_DATA_FILE_SIZE_IN_MB
+    video_files_size_in_mb: float = DEFAULT_VIDEO_FILE_SIZE_IN_MB
     default_task: str = "unspecified task"
 
 
@@ -123,17 +124,17 @@ def _next_file(chunk: int, file: int, chunks_size: int) -> tuple[int, int]:
 
 
 class _Video:
-    """One mp4 being written: frames from many episodes back to back, pts = frame number."""
+    """One episode's frames encoded to a file of its own, pts = frame number (as LeRobot encodes each
+    episode before appending it to the shared file)."""
 
     def __init__(self, path: Path, codec: str, cfg: ExportConfig, w: int, h: int) -> None:
         import av
 
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
-        self.opts: dict[str, str] = {"g": str(cfg.g), "crf": str(cfg.crf)}
         preset = cfg.preset if cfg.preset is not None else (12 if codec == "libsvtav1" else "veryfast")
         self.preset = preset
-        self.opts["preset"] = str(preset)
+        self.opts = {"g": str(cfg.g), "crf": str(cfg.crf), "preset": str(preset)}
         self.c = av.open(str(path), "w", options={"movflags": "faststart"})
         self.s = self.c.add_stream(codec, rate=cfg.fps, options=self.opts)
         self.s.width, self.s.height, self.s.pix_fmt = w, h, cfg.pix_fmt
@@ -148,16 +149,68 @@ class _Video:
             self.c.mux(p)
         self.n += 1
 
-    def size_mb(self) -> float:
-        try:
-            return os.path.getsize(self.path) / (1024 * 1024)
-        except OSError:
-            return 0.0
-
     def close(self) -> None:
         for p in self.s.encode():
             self.c.mux(p)
         self.c.close()
+
+
+class _VideoFiles:
+    """The shared mp4 files of one video key: episode parts are appended (stream copy, pts shifted)
+    until the next would pass ``video_files_size_in_mb``; then a new file starts (LeRobot's rule)."""
+
+    def __init__(self, root: Path, key: str, fps: int, limit_mb: float, chunks_size: int) -> None:
+        self.root, self.key, self.fps = root, key, fps
+        self.limit = limit_mb * 1024 * 1024
+        self.chunks_size = chunks_size
+        self.chunk = self.file = 0
+        self.parts: list[tuple[Path, int]] = []
+        self.bytes = 0
+        self.frames = 0  # in the current file
+        self.written: list[Path] = []
+
+    def path(self) -> Path:
+        return self.root / VIDEO_PATH.format(video_key=self.key, chunk_index=self.chunk, file_index=self.file)
+
+    def add(self, part: Path, n: int) -> tuple[int, int, float]:
+        """Append an encoded episode; returns (chunk, file, from_timestamp) of where it went."""
+        size = part.stat().st_size
+        if self.parts and self.bytes + size >= self.limit:
+            self.flush()
+            self.chunk, self.file = _next_file(self.chunk, self.file, self.chunks_size)
+        start = self.frames
+        self.parts.append((part, n))
+        self.bytes += size
+        self.frames += n
+        return self.chunk, self.file, start / self.fps
+
+    def flush(self) -> None:
+        if not self.parts:
+            return
+        import av
+
+        out = self.path()
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with av.open(str(out), "w", options={"movflags": "faststart"}) as oc:
+            ost = None
+            frames = 0
+            for part, n in self.parts:
+                with av.open(str(part)) as ic:
+                    ist = ic.streams.video[0]
+                    if ost is None:
+                        ost = oc.add_stream_from_template(ist, opaque=True)
+                    off = int(round(Fraction(frames, self.fps) / ist.time_base))
+                    for pkt in ic.demux(ist):
+                        if pkt.dts is None:  # the demuxer's end-of-stream marker
+                            continue
+                        pkt.pts += off
+                        pkt.dts += off
+                        pkt.stream = ost
+                        oc.mux(pkt)
+                frames += n
+                part.unlink()
+        self.written.append(out)
+        self.parts, self.bytes, self.frames = [], 0, 0
 
 
 def _fill(a: np.ndarray) -> np.ndarray:
@@ -361,9 +414,8 @@ def export_lerobot(store: Store, out: str | Path, rows: Sequence[EpisodeRow] | N
     data_path.parent.mkdir(parents=True, exist_ok=True)
     writer = pq.ParquetWriter(str(data_path), schema, compression="snappy", use_dictionary=True)
     data_bytes = 0
-    videos: dict[str, _Video] = {}
-    vidx: dict[str, tuple[int, int]] = {k: (0, 0) for k in VIDEO_KEYS}
-    first_video: dict[str, Path] = {}
+    vfiles = {k: _VideoFiles(tmp, k, cfg.fps, cfg.video_files_size_in_mb, cfg.chunks_size) for k in VIDEO_KEYS}
+    parts_dir = tmp / ".parts"
     preset_used: Any = None
     ep_rows: list[dict[str, Any]] = []
     all_stats: dict[str, list[dict[str, np.ndarray]]] = {}
@@ -399,28 +451,22 @@ def export_lerobot(store: Store, out: str | Path, rows: Sequence[EpisodeRow] | N
                     "dataset_from_index": from_index, "dataset_to_index": from_index + n,
                 }
                 for key, view in VIDEO_KEYS.items():
-                    v = videos.get(key)
-                    if v is not None and v.size_mb() >= cfg.video_files_size_in_mb:
-                        v.close()
-                        vidx[key] = _next_file(*vidx[key], cfg.chunks_size)
-                        v = None
-                    if v is None:
-                        ci, fi = vidx[key]
-                        p = tmp / VIDEO_PATH.format(video_key=key, chunk_index=ci, file_index=fi)
-                        v = videos[key] = _Video(p, codec, cfg, w, h)
-                        first_video.setdefault(key, p)
-                        preset_used = v.preset
-                    start = v.n
+                    v = _Video(parts_dir / f"{key}-{ei:06d}.mp4", codec, cfg, w, h)
+                    preset_used = v.preset
                     sample = set(_sample_indices(n))
                     sampled: list[np.ndarray] = []
-                    for rgb, i in _frames(ep, view, w, h, cv2):
-                        v.add(rgb)
-                        if i in sample:
-                            sampled.append(rgb)
+                    try:
+                        for rgb, i in _frames(ep, view, w, h, cv2):
+                            v.add(rgb)
+                            if i in sample:
+                                sampled.append(rgb)
+                    finally:
+                        v.close()
                     ep_stats[key] = _image_stats(sampled)
-                    meta[f"videos/{key}/chunk_index"], meta[f"videos/{key}/file_index"] = vidx[key]
-                    meta[f"videos/{key}/from_timestamp"] = start / cfg.fps
-                    meta[f"videos/{key}/to_timestamp"] = (start + n) / cfg.fps
+                    ci, fi, t0 = vfiles[key].add(v.path, n)
+                    meta[f"videos/{key}/chunk_index"], meta[f"videos/{key}/file_index"] = ci, fi
+                    meta[f"videos/{key}/from_timestamp"] = t0
+                    meta[f"videos/{key}/to_timestamp"] = t0 + n / cfg.fps
                 for k, s in ep_stats.items():
                     all_stats.setdefault(k, []).append(s)
                     for sk, sv in s.items():
@@ -439,8 +485,9 @@ def export_lerobot(store: Store, out: str | Path, rows: Sequence[EpisodeRow] | N
                 progress(ei + 1, len(rows))
     finally:
         writer.close()
-        for v in videos.values():
-            v.close()
+    for vf in vfiles.values():
+        vf.flush()
+    shutil.rmtree(parts_dir, ignore_errors=True)
     if not ep_rows:
         shutil.rmtree(tmp)
         raise ValueError("the selected episodes have no frames")
@@ -450,7 +497,7 @@ def export_lerobot(store: Store, out: str | Path, rows: Sequence[EpisodeRow] | N
                    compression="snappy")
     _write_tasks(tmp / "meta" / "tasks.parquet", tasks)
     for key in VIDEO_KEYS:
-        feats[key]["info"] = _video_info(first_video[key], codec, cfg, preset_used)
+        feats[key]["info"] = _video_info(vfiles[key].written[0], codec, cfg, preset_used)
     info = {
         "codebase_version": CODEBASE_VERSION, "robot_type": cfg.robot_type, "total_episodes": len(ep_rows),
         "total_frames": total, "total_tasks": len(tasks), "chunks_size": cfg.chunks_size,
