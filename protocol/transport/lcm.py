@@ -111,6 +111,7 @@ class LcmTransport(Transport):
         self._now = clock_ns
         self._badlog = RateLimitedLog(log, log_interval_s)
         self._queue: deque[tuple[str, bytes, int]] = deque()
+        self._handle_failures = 0  # consecutive failed handle calls (see _pump)
         self._closed = False
         self._send_lock = threading.Lock()  # unique sequence numbers when several threads publish
         self.url = url
@@ -215,8 +216,16 @@ class LcmTransport(Transport):
             while n > 0 and budget > 0:
                 n = self._lc.handle_timeout(0)
                 budget -= 1
+            self._handle_failures = 0
         except (RuntimeError, OSError) as e:
-            raise TransportError(f"LCM handle failed: {e}") from None
+            # pylcm reports a signal interrupting its select (SIGTERM on shutdown) as a bare
+            # "returned -1" OSError, indistinguishable from a real failure. Treat a few in a row as
+            # "nothing received" (after a short pause, so a persistent fault cannot spin), and
+            # only a persistent run of them as the transport having failed.
+            self._handle_failures += 1
+            if self._handle_failures > 50:
+                raise TransportError(f"LCM handle failed repeatedly: {e}") from None
+            time.sleep(min(max(timeout_s, 0.0), 0.01))
         finally:
             hl.release()
 
