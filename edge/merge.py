@@ -173,15 +173,17 @@ class Merger:
             return  # the headset is silent: nothing to wait for
         limit = t_ns + int(self.cfg.max_wait_ms * 1e6)
         if native:
-            # The next sample is due one period after the latest and then needs the usual network time.
-            # If it cannot be here before the limit, waiting only adds latency: the latest sample is then
-            # the nearest one anyway, and the pose is extrapolated from it over a fraction of a period.
-            expect = self._to_local(latest[0] + self.headset.sample_period_ns(), True) \
-                + self.headset.arrival_latency_ns(0.95) + 1_000_000
-            if expect > limit:
-                self.counts["no_wait"] += 1
-                return
-            limit = max(expect, now)
+            period = self.headset.sample_period_ns()
+            # The next sample is due one period after the latest, plus its usual network time.
+            expect = self._to_local(latest[0] + period, True) + self.headset.arrival_latency_ns(0.5) + 1_000_000
+            if t_remote - latest[0] <= period // 2:
+                # The latest sample is the nearest one whatever comes next: waiting would only turn a
+                # short extrapolation into an interpolation, so do it only if the next one is due soon.
+                if expect > limit:
+                    self.counts["no_wait"] += 1
+                    return
+                limit = min(limit, max(expect + 2_000_000, now))
+            # Otherwise the next sample will be nearer than the latest: wait for it (up to the limit).
         if deadline_ns is not None:
             limit = min(limit, deadline_ns)
         left = (limit - now) / 1e9

@@ -18,6 +18,7 @@ seconds, i.e. the least delayed packet) keeps pairing possible, and frames say C
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import select
 import socket
@@ -83,6 +84,20 @@ class HeadsetStats:
     forward_dropped: int = 0  # nothing to send to yet (no headset heard)
     sync_replies: int = 0
     other: int = 0  # valid messages the headset has no business sending us
+
+
+def kernel_arrival(r: Any) -> Any:
+    """``r`` with its receive time taken from the kernel's stamp (SO_TIMESTAMPNS, CLOCK_REALTIME) moved
+    onto the monotonic clock, when there is one: the moment the datagram reached the socket, not when
+    this thread got round to reading it, which on a busy Pi can be milliseconds later. Sample arrival
+    times and the t4 of clock sync both come from it."""
+    kt = getattr(r, "kernel_t_ns", None)
+    if not kt:
+        return r
+    mono = kt + (time.monotonic_ns() - time.time_ns())
+    if 0 <= r.recv_t_ns - mono < 1_000_000_000:
+        return dataclasses.replace(r, recv_t_ns=mono)
+    return r
 
 
 class _LockedSender:
@@ -193,6 +208,7 @@ class HeadsetLink:
 
     # -- receive -----------------------------------------------------------------------------------
     def handle(self, r: Any) -> None:
+        r = kernel_arrival(r)
         msg = r.msg
         if isinstance(msg, HeadsetPacket):
             self._learn_addr(r.addr)

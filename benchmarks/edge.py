@@ -1,0 +1,223 @@
+"""Edge benchmark (issue 3): the emulated rig, end to end, as real processes on loopback.
+
+    .venv/bin/python benchmarks/edge.py            # about 80 s
+    .venv/bin/python benchmarks/edge.py --quick    # shorter runs
+
+Three processes per condition: the headset emulator (72 Hz, 250 ms clock offset, 50 ppm skew, 1 ms
+latency + uniform 0..3 ms jitter each way, loss as given), the serial encoder emulator on a pty, and
+``egoguide edge run`` with the synthetic 640x480 camera at 20 Hz. This script is the workstation: it
+receives the EdgeFrames and compares them with the emulator's ground truth (its clock parameters and
+trajectory, from its truth file).
+
+Figures, per condition:
+- pairing error |pose_t - t| p50/p99 (goal at 0 % loss: p99 <= 7 ms, half a 72 Hz period);
+- timing error of the interpolated wrist pose against the true trajectory: the time shift tau with
+  p_est ~= p_true(t + tau), tau = v.(p_est - p_true)/|v|^2, over frames where the hand moves faster
+  than 5 cm/s (goal p99 <= 1 ms), plus the position error;
+- share of frames validly paired within 20 ms (goal at 5 % loss: >= 99 %);
+- per-frame edge cost (JPEG 640x480 + merge + send, measured inside the edge) and capture-to-send
+  latency (capture time to the socket send, inside the edge; also capture to our receive) p99
+  (goals 10 / 15 ms on this machine; a Pi is slower).
+The baseline run side by side is the same rig with ``max_wait_ms = 0`` (the edge never waits for the
+headset sample after the frame): what waiting buys in pairing error, and what it costs in latency.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from egoguide.hw.emulate_cli import write_rig_config
+from egoguide.hw.headset import Trajectory
+from egoguide.protocol import EdgeFrame, Missing
+from egoguide.protocol.transport import open_transport
+
+RESULTS = Path(__file__).resolve().parent / "results" / "edge.json"
+EGO = [sys.executable, "-m", "egoguide.cli.main"]
+
+
+def free_ports(n: int) -> list[int]:
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+def pct(xs, q):
+    return float(np.percentile(np.asarray(xs, dtype=float), q)) if len(xs) else float("nan")
+
+
+def run_condition(name: str, loss: float, max_wait_ms: float, warmup_s: float, measure_s: float,
+                  workdir: Path) -> dict[str, Any]:
+    d = workdir / name
+    d.mkdir(parents=True)
+    hs, guid, ctrl, ex, ws = free_ports(5)
+    ports = {"headset": hs, "guidance": guid, "control": ctrl, "exumi": ex}
+    cfg = write_rig_config(d, ("127.0.0.1", ws), ports, "synthetic://?width=640&height=480&fps=20",
+                           str(d / "metrics.json"), extra=f"\n[merge]\nmax_wait_ms = {max_wait_ms}\n")
+    listener = open_transport(f"udp://?bind=127.0.0.1:{ws}")
+    link = d / "encoder.tty"
+    env = dict(os.environ)
+    env.pop("NOTIFY_SOCKET", None)
+    procs = []
+    logs = []
+
+    def spawn(tag, argv):
+        f = open(d / f"{tag}.log", "wb")
+        logs.append(f)
+        p = subprocess.Popen(EGO + argv, stdout=f, stderr=subprocess.STDOUT, env=env)
+        procs.append((tag, p))
+        return p
+
+    frames: list[tuple[EdgeFrame, int]] = []
+    try:
+        spawn("encoder", ["emulate", "encoder", "--link", str(link)])
+        end = time.monotonic() + 10
+        while not link.exists() and time.monotonic() < end:
+            time.sleep(0.05)
+        spawn("headset", ["emulate", "headset", "--edge", f"127.0.0.1:{hs}", "--bind", f"127.0.0.1:{guid}",
+                          "--offset-ms", "250", "--skew-ppm", "50", "--latency-ms", "1", "--jitter-ms", "3",
+                          "--loss", str(loss), "--recording", "on", "--quiet",
+                          "--truth-file", str(d / "truth.json")])
+        spawn("edge", ["edge", "run", "--config", str(cfg)])
+        t_start = time.monotonic()
+        while time.monotonic() - t_start < warmup_s + measure_s:
+            r = listener.recv(timeout=0.5)
+            if r is not None and isinstance(r.msg, EdgeFrame) and time.monotonic() - t_start >= warmup_s:
+                frames.append((r.msg, r.recv_t_ns))
+    finally:
+        for _tag, p in procs[::-1]:  # the edge first, so it writes its metrics with its devices still up
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for f in logs:
+            f.close()
+        listener.close()
+    truth = json.loads((d / "truth.json").read_text())
+    metrics = json.loads((d / "metrics.json").read_text())
+    return analyse(name, loss, max_wait_ms, frames, truth, metrics)
+
+
+def analyse(name, loss, max_wait_ms, frames, truth, metrics) -> dict[str, Any]:
+    traj = Trajectory(truth["seed"])
+    anchor, off, skew = truth["anchor_mono_ns"], truth["offset_ns"], truth["skew_ppm"]
+    n = len(frames)
+    paired = [f for f, _ in frames if not f.missing & Missing.HEADSET_UNSYNCED]
+    pair_err = [abs(f.pairing_error_ns) / 1e6 for f in paired]
+    tau, pos_err = [], []
+    for f in paired:
+        if f.wrist_pose is None:
+            continue
+        t_h = (f.t_ns + off + (f.t_ns - anchor) * skew * 1e-6) / 1e9  # the emulator's (step-free) clock
+        p_true, _ = traj.wrist(t_h)
+        v = traj.wrist_velocity(t_h)
+        e = np.asarray(f.wrist_pose.position) - p_true
+        pos_err.append(float(np.linalg.norm(e)) * 1e3)
+        sp = float(np.dot(v, v))
+        if sp > 0.05**2:
+            tau.append(abs(float(np.dot(v, e)) / sp) * 1e3)
+    recv_lat = [(rt - f.t_ns) / 1e6 for f, rt in frames if f.wrist_image is not None]
+    m = metrics
+    return {
+        "condition": name, "loss": loss, "max_wait_ms": max_wait_ms, "frames": n,
+        "fps": n / max(1e-9, (frames[-1][0].t_ns - frames[0][0].t_ns) / 1e9) if n > 1 else 0.0,
+        "pairing_error_ms": {"p50": pct(pair_err, 50), "p99": pct(pair_err, 99), "max": max(pair_err, default=None)},
+        "pose_timing_error_ms": {"p50": pct(tau, 50), "p99": pct(tau, 99), "n": len(tau)},
+        "pose_position_error_mm": {"p50": pct(pos_err, 50), "p99": pct(pos_err, 99)},
+        "paired_share": len(paired) / n if n else 0.0,
+        "complete_share": sum(1 for f, _ in frames if f.missing == 0) / n if n else 0.0,
+        "edge_cost_ms": m["cost_ms"], "jpeg_ms": m["jpeg_ms"], "merge_ms": m["merge_ms"], "wait_ms": m["wait_ms"],
+        "capture_to_send_ms": m["latency_ms"],
+        "capture_to_receive_ms": {"p50": pct(recv_lat, 50), "p99": pct(recv_lat, 99)},
+        "merge_counts": m["merge_counts"],
+        "clock": m["headset"].get("clock", {}),
+        "emulator_truth": {"offset_ns": off, "skew_ppm": skew},
+    }
+
+
+def strip(m: dict[str, Any]) -> dict[str, Any]:
+    return {k: ({kk: vv for kk, vv in v.items() if kk != "values"} if isinstance(v, dict) else v) for k, v in m.items()}
+
+
+def table(results: list[dict[str, Any]]) -> str:
+    rows = [("", *[r["condition"] for r in results]),
+            ("frames (fps)", *[f"{r['frames']} ({r['fps']:.1f})" for r in results]),
+            ("pairing error p50 / p99, ms", *[f"{r['pairing_error_ms']['p50']:.2f} / {r['pairing_error_ms']['p99']:.2f}"
+                                             for r in results]),
+            ("pose timing error p50 / p99, ms", *[f"{r['pose_timing_error_ms']['p50']:.3f} / "
+                                                 f"{r['pose_timing_error_ms']['p99']:.3f}" for r in results]),
+            ("pose position error p99, mm", *[f"{r['pose_position_error_mm']['p99']:.3f}" for r in results]),
+            ("paired within 20 ms", *[f"{100 * r['paired_share']:.2f} %" for r in results]),
+            ("frames with nothing missing", *[f"{100 * r['complete_share']:.2f} %" for r in results]),
+            ("edge cost p50 / p99, ms", *[f"{r['edge_cost_ms']['p50']:.2f} / {r['edge_cost_ms']['p99']:.2f}"
+                                         for r in results]),
+            ("  of which JPEG 640x480 p50, ms", *[f"{r['jpeg_ms']['p50']:.2f}" for r in results]),
+            ("capture-to-send p50 / p99, ms", *[f"{r['capture_to_send_ms']['p50']:.2f} / "
+                                               f"{r['capture_to_send_ms']['p99']:.2f}" for r in results]),
+            ("capture-to-receive p99, ms", *[f"{r['capture_to_receive_ms']['p99']:.2f}" for r in results]),
+            ("clock offset error, ms", *[f"{(r['clock'].get('offset_ns', 0) - r['emulator_truth']['offset_ns']) / 1e6:+.3f}"
+                                        for r in results]),
+            ("skew estimate, ppm (true 50)", *[f"{r['clock'].get('skew_ppm', float('nan')):.1f}" for r in results])]
+    widths = [max(len(str(row[i])) for row in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(str(c).ljust(w) for c, w in zip(row, widths, strict=True)) for row in rows]
+    lines.insert(1, "-" * len(lines[0]))
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="shorter runs (about 35 s)")
+    args = ap.parse_args()
+    warm, meas = (4.0, 8.0) if args.quick else (5.0, 20.0)
+    conditions = [("loss 0 %", 0.0, 12.0), ("loss 5 %", 0.05, 12.0), ("loss 0 %, no wait (baseline)", 0.0, 0.0)]
+    with tempfile.TemporaryDirectory(prefix="egoguide-bench-edge-") as tmp:
+        results = [run_condition(f"c{i}", loss, wait, warm, meas, Path(tmp)) | {"label": label}
+                   for i, (label, loss, wait) in enumerate(conditions)]
+    for r in results:
+        r["condition"] = r.pop("label")
+    print(table(results))
+    r0, r5, base = results
+    goals = {
+        "pairing_p99_le_7ms_at_0_loss": r0["pairing_error_ms"]["p99"] <= 7.0,
+        "pose_timing_p99_le_1ms_at_0_loss": r0["pose_timing_error_ms"]["p99"] <= 1.0,
+        "paired_share_ge_99pct_at_5_loss": r5["paired_share"] >= 0.99,
+        "edge_cost_p99_le_10ms": r0["edge_cost_ms"]["p99"] <= 10.0,
+        "capture_to_send_p99_le_15ms": r0["capture_to_send_ms"]["p99"] <= 15.0,
+    }
+    print("\ngoals: " + ", ".join(f"{k}={'yes' if v else 'NO'}" for k, v in goals.items()))
+    print(f"waiting for the next headset sample: pairing p99 {base['pairing_error_ms']['p99']:.2f} -> "
+          f"{r0['pairing_error_ms']['p99']:.2f} ms (x{base['pairing_error_ms']['p99'] / r0['pairing_error_ms']['p99']:.2f}),"
+          f" capture-to-send p99 {base['capture_to_send_ms']['p99']:.2f} -> {r0['capture_to_send_ms']['p99']:.2f} ms")
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps({
+        "machine": {"python": platform.python_version(), "cpu": platform.processor() or platform.machine(),
+                    "cores": os.cpu_count()},
+        "setup": {"headset_hz": 72, "camera_hz": 20, "camera": "synthetic 640x480, JPEG q80", "offset_ms": 250,
+                  "skew_ppm": 50, "latency_ms": 1, "jitter_ms": "uniform 0..3 each way", "warmup_s": warm,
+                  "measure_s": meas},
+        "results": [strip(r) for r in results], "goals": goals,
+    }, indent=2, default=float))
+    print(f"wrote {RESULTS}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
