@@ -68,8 +68,11 @@ class WorkstationDaemon:
         self.store = Store(cfg.store_path, cfg.store)
         for rep in self.store.status.recovered:
             log.warning("recovered %s: %s", rep.episode_id, rep.note)
-        self.consumers = [*self.extra_consumers, *(load_consumer(c["factory"], c.get("options", {}))
-                                                   for c in cfg.consumers)]
+        # A [[consumers]] table: factory = "module:callable"; every other key (and an optional
+        # options = {...} table) is passed to the factory.
+        self.consumers = [*self.extra_consumers, *(
+            load_consumer(c["factory"], {**{k: v for k, v in c.items() if k not in ("factory", "options")},
+                                         **c.get("options", {})}) for c in cfg.consumers)]
         self.recorder = Recorder(self.store, cfg.recorder, cfg.filters, on_event=self._on_event,
                                  consumers=self.consumers)
         self.session = self.recorder.session
@@ -312,6 +315,13 @@ class WorkstationDaemon:
             parts.append(f"{bad} bad packets")
         if self.session_log is not None and self.session_log.error:
             parts.append(self.session_log.error)
+        for c in self.consumers:
+            try:
+                line = c.status()
+            except Exception:
+                line = ""
+            if line:
+                parts.append(line)
         return " | ".join(parts)
 
 

@@ -131,7 +131,7 @@ class Episode:
     def interrupted(self) -> bool:
         if self.row is not None:
             return bool(self.row.interrupted)
-        return self.meta.get("end", {}).get("reason") in ("interrupted", "disk_full", "shutdown", "edge_restart")
+        return self.meta.get("end", {}).get("reason", "stopped") != "stopped"
 
     @property
     def accepted(self) -> bool | None:

@@ -226,7 +226,9 @@ class Store:
         fields = dict(
             status="pending", path=self.rel(fin.path), frames=fin.frames, bytes=fin.bytes, sha256=fin.sha256,
             duration_s=m.get("duration_s", 0.0), first_t_ns=m.get("first_t_ns"), last_t_ns=m.get("last_t_ns"),
-            end_reason=reason, interrupted=reason not in ("stopped", "recovered") or bool(m.get("interrupted")),
+            # Only the demonstrator's stop is a clean ending; a crash (recovered), silence, a full disk
+            # or a shutdown all cut the episode short.
+            end_reason=reason, interrupted=reason != "stopped" or bool(m.get("interrupted")),
             recovered=bool(m.get("recovered")), note=str(end.get("note", m.get("recovery_note", ""))),
             ended_at=end.get("wall_time"), **_row_fields(m),
         )
