@@ -10,13 +10,14 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+from ws_support import EdgeSender, daemon_thread, free_udp_port, ws_config
+
 from egoguide.cli.main import main
 from egoguide.workstation.dataset.stats import compute
 from egoguide.workstation.filters import FilterConfig
 from egoguide.workstation.recorder import Recorder, RecorderConfig, RigInfo
 from egoguide.workstation.store import Store, StoreConfig
 from egoguide.workstation.synthetic import FRAME_NS, Scene, SceneConfig
-from ws_support import EdgeSender, daemon_thread, free_udp_port, ws_config
 
 ROOT = Path(__file__).resolve().parents[1]
 UNIT = ROOT / "deploy" / "systemd" / "egoguide-workstation.service"

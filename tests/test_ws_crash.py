@@ -8,10 +8,11 @@ import signal
 import threading
 import time
 
+from ws_support import EdgeSender, NotifySocket, free_udp_port, start_daemon_process, write_toml, ws_config
+
 from egoguide.workstation.sessionlog import read_events, session_files
 from egoguide.workstation.store import Store
 from egoguide.workstation.synthetic import Scene
-from ws_support import EdgeSender, NotifySocket, free_udp_port, start_daemon_process, write_toml, ws_config
 
 FPS = 20
 

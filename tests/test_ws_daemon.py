@@ -10,13 +10,6 @@ import sys
 import time
 
 import pytest
-from egoguide.protocol import DeviceInfo, DeviceStatus, decode_envelope
-from egoguide.protocol.channels import DEVICE_STATUS, EDGE_FRAME, RECORDER_EVENT
-from egoguide.workstation.config import from_dict
-from egoguide.workstation.replay import replay
-from egoguide.workstation.sessionlog import read_events, session_files
-from egoguide.workstation.store import Store
-from egoguide.workstation.synthetic import Scene
 from ws_support import (
     EdgeSender,
     NotifySocket,
@@ -28,6 +21,14 @@ from ws_support import (
     write_toml,
     ws_config,
 )
+
+from egoguide.protocol import DeviceInfo, DeviceStatus, decode_envelope
+from egoguide.protocol.channels import DEVICE_STATUS, EDGE_FRAME, RECORDER_EVENT
+from egoguide.workstation.config import from_dict
+from egoguide.workstation.replay import replay
+from egoguide.workstation.sessionlog import read_events, session_files
+from egoguide.workstation.store import Store
+from egoguide.workstation.synthetic import Scene
 
 
 def test_daemon_records_answers_the_edge_and_logs_the_session(tmp_path):
