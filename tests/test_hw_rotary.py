@@ -317,3 +317,13 @@ def test_real_as5600_without_a_bus_reports_instead_of_crashing():
 def test_bad_device_strings_are_refused_clearly(url, msg):
     with pytest.raises((DeviceURLError, RotaryError), match=msg):
         open_rotary(url)
+
+
+def test_the_documented_example_frame_parses():
+    import re
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[1] / "deploy" / "raspberry-pi.md").read_text()
+    example = re.search(r"e\.g\.\s+(\$ENC,[^\s]+)", doc).group(1).encode() + b"\n"
+    (f,) = list(FrameParser().feed(example))
+    assert (f.seq, f.raw, f.status) == (17, 2048, 0x20)

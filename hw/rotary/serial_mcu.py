@@ -3,7 +3,7 @@
 Framing (v1), one ASCII line per reading, NMEA-style so it is easy to emit from an Arduino and to
 read in a terminal:
 
-    $ENC,<seq>,<raw>,<status>*<ck>\\n            e.g.  $ENC,17,2048,20*4B
+    $ENC,<seq>,<raw>,<status>*<ck>\\n            e.g.  $ENC,17,2048,20*6E
 
 - ``seq``: decimal 0..65535, +1 per reading, wrapping; a gap tells the host how many were lost.
 - ``raw``: decimal angle in counts, 0..counts-1 (4095 for an AS5600).
