@@ -47,7 +47,7 @@ def wait_until(pred, timeout=4.0, step=0.02):
 
 
 class Rig:
-    def __init__(self, tmp):
+    def __init__(self, tmp, key=None):
         hs, guid, ctrl, ws, ex = free_ports(5)
         self.node = tmp / "video0"
         self.node.touch()
@@ -58,20 +58,23 @@ class Rig:
         cal = tmp / "gripper.json"
         GripperCalibration.fit([(3900, 0.0), (804, 0.1)]).save(cal)
         self.cfg = config_from_dict({
-            "edge": {"sender": "edge-test", "status_interval_s": 0.5, "ready_timeout_s": 3.0},
+            "edge": {"sender": "edge-test", "status_interval_s": 0.5, "ready_timeout_s": 3.0,
+                     "key_file": str(tmp / "edge.key") if key else ""},
             "camera": {"device": f"synthetic://?width=320&height=240&fps=20&device={self.node}"},
             "encoder": {"device": f"emulated-i2c://{self.bus}/0x36", "calibration": str(cal)},
             "headset": {"bind": f"127.0.0.1:{hs}", "exumi_bind": f"127.0.0.1:{ex}", "guidance_port": guid},
             "workstation": {"url": f"udp://127.0.0.1:{ws}?bind=127.0.0.1:{ctrl}"},
             "merge": {"state_hold_s": 0.5},
         })
-        self.ws = open_transport(f"udp://127.0.0.1:{ctrl}?bind=127.0.0.1:{ws}", sender="ws", clock="ws")
+        self.key = key
+        self.ws = open_transport(f"udp://127.0.0.1:{ctrl}?bind=127.0.0.1:{ws}", sender="ws", clock="ws", key=key)
         self.out = io.StringIO()
         self.emu = HeadsetEmulator(HeadsetEmulatorConfig(edge=("127.0.0.1", hs), bind=("127.0.0.1", guid),
                                                          offset_ms=250, skew_ppm=50, jitter_ms=2,
-                                                         recording="on", task="pick", head_image_hz=72),
+                                                         recording="on", task="pick", head_image_hz=72,
+                                                         key=key),
                                    out=self.out).start()
-        self.edge = EdgeService(self.cfg).start()
+        self.edge = EdgeService(self.cfg, key).start()
         assert self.edge.wait_ready(3.0)
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._loop, daemon=True)
@@ -238,3 +241,46 @@ def test_garbage_on_every_port_is_counted_and_streaming_goes_on(rig):
     link = rig.edge.headset
     assert wait_until(lambda: link.transport.stats.malformed >= 20 and link.stats.exumi_bad >= 20)
     assert rig.edge.uplink.stats.malformed >= 20
+
+
+def test_a_headset_clock_jump_while_streaming(rig):
+    rig.emu.jump(5000.0)  # the headset's clock steps 5 s forward
+    t0 = time.monotonic_ns()
+    assert wait_until(lambda: rig.edge.headset.stats.clock_jumps == 1, 3.0)
+    assert wait_until(lambda: sum(1 for f in rig.frames if f.t_ns > t0 and f.missing == 0) >= 10, 6.0)
+    fs = [f for f in rig.frames if f.t_ns > t0]
+    # frames kept coming at 20 Hz through the jump; those paired before the new sync say so
+    assert (fs[-1].t_ns - fs[0].t_ns) / 1e6 / max(1, len(fs) - 1) < 70
+    assert any(f.missing & Missing.CLOCK_UNSYNCED for f in fs)
+    good = [f for f in fs if f.missing == 0]
+    assert abs(good[-1].clock_offset_ns - 5250e6) < 3e6  # the new offset, estimated again
+    assert abs(good[-1].pairing_error_ns) <= 20e6
+
+
+def test_with_a_key_links_are_authenticated_and_forgeries_counted(tmp_path):
+    from egoguide.protocol import HeadsetPacket, Pose, encode, generate_key
+
+    key = generate_key(tmp_path / "edge.key")
+    r = Rig(tmp_path, key=key)
+    try:
+        assert wait_until(lambda: r.edge.headset.clock_synced, 4.0)
+        fs = r.frames_after(time.monotonic_ns(), 10)
+        assert sum(1 for f in fs if f.missing == 0) >= 8
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        hs = int(r.cfg.headset.bind.rsplit(":", 1)[1])
+        ctrl = int(r.cfg.workstation.url.rsplit(":", 1)[1])
+        forged = HeadsetPacket(t_ns=r.emu.clock.now(), head=Pose(), wrist=Pose((5.0, 5.0, 5.0)))
+        for i in range(10):
+            s.sendto(encode(forged, sender="evil", seq=i + 1), ("127.0.0.1", hs))
+            s.sendto(encode(Guidance(frame_index=666, frame_t_ns=0), sender="evil", seq=i + 1), ("127.0.0.1", ctrl))
+        s.close()
+        assert wait_until(lambda: r.edge.headset.transport.stats.unauthenticated >= 10
+                          and r.edge.uplink.stats.unauthenticated >= 10)
+        t1 = time.monotonic_ns()
+        fs = r.frames_after(t1, 10)
+        assert all(f.wrist_pose is None or f.wrist_pose.position != (5.0, 5.0, 5.0) for f in fs)
+        assert sum(1 for f in fs if f.missing == 0) >= 8
+        assert "frame=666" not in r.out.getvalue()  # the forged guidance never reached the headset
+        assert wait_until(lambda: any(d.name == "headset" and d.errors >= 10 for d in r.status[-1].devices))
+    finally:
+        r.close()

@@ -147,6 +147,11 @@ class HeadsetEmulator:
             self._cam = SyntheticCamera(*cfg.head_image_size, seed=cfg.seed + 1)
             self._jpeg = JpegEncoder(quality=cfg.head_image_quality)
 
+    def jump(self, ms: float) -> None:
+        """Step the headset clock by ``ms`` now (an OS time correction, an app restart)."""
+        self.clock.steps.append((time.monotonic_ns(), int(ms * 1e6)))
+        self.clock.steps.sort()
+
     # -- truth ---------------------------------------------------------------------------------------
     def truth(self) -> dict[str, Any]:
         """Everything a benchmark needs to recompute the true poses (JSON-able)."""
