@@ -21,6 +21,7 @@ CAMERAS: Registry[Camera] = Registry("camera", {
     "v4l2": "egoguide.hw.camera.opencv:open_v4l2",
     "video": "egoguide.hw.camera.opencv:open_video",
     "synthetic": "egoguide.hw.camera.synthetic:open_synthetic",
+    "sim": "egoguide.hw.sim.devices:open_sim_camera",
 }, needs={"v4l2": "opencv-python-headless", "video": "opencv-python-headless",
           "synthetic": "opencv-python-headless"})
 

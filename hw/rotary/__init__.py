@@ -23,6 +23,7 @@ ROTARY: Registry[RotarySensor] = Registry("rotary", {
     "emulated-i2c": "egoguide.hw.rotary.as5600:open_emulated_i2c",
     "serial": "egoguide.hw.rotary.serial_mcu:open_serial",
     "can": "egoguide.hw.rotary.can_encoder:open_can",
+    "sim": "egoguide.hw.sim.devices:open_sim_rotary",
 }, needs={"as5600": "smbus2", "serial": "pyserial", "can": "python-can"})
 
 

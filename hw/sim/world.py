@@ -782,6 +782,65 @@ class World:
                 obs[f"{cam}_image"] = self.render(cam, size)
         return obs
 
+    # Render state (the sim devices: one process simulates, others render what it sees) ----------
+    def render_state(self) -> dict:
+        """Everything a camera needs to draw this moment, as plain lists (msgpack/JSON-able)."""
+        occ = None
+        if self.occluder is not None:
+            occ = [float(v) for v in self.occluder[0].ravel()] + [float(v) for v in self.occluder[1]]
+        return {
+            "task": self.task.name, "mode": self.mode, "t": float(self.t),
+            "tool": [float(v) for v in self.tool.ravel()], "width": float(self.width),
+            "head": [float(v) for v in self.head_pose().ravel()],
+            "ego": [float(v) for v in self.T_world_ego.ravel()],
+            "bodies": [[float(v) for v in b.pose.ravel()] for b in self.bodies],
+            "occluder": occ, "stage": int(self.stage), "partial": bool(self.partial),
+            "held": next((i for i, b in enumerate(self.bodies) if b.held), -1),
+        }
+
+    def apply_render_state(self, d: dict) -> None:
+        """Show the moment ``render_state`` described (same task and mode). Raises ValueError on
+        anything malformed, leaving the world as it was."""
+
+        def mat(v, n=16) -> np.ndarray:
+            if not isinstance(v, list | tuple) or len(v) != n:
+                raise ValueError(f"expected {n} numbers")
+            a = np.array(v, dtype=float)
+            if not np.all(np.isfinite(a)):
+                raise ValueError("non-finite value")
+            return a
+
+        if d.get("task") != self.task.name or d.get("mode") != self.mode:
+            raise ValueError(f"state is for task {d.get('task')!r} in mode {d.get('mode')!r}, "
+                             f"this world is {self.task.name!r} in {self.mode!r}")
+        bodies = d.get("bodies")
+        if not isinstance(bodies, list) or len(bodies) != len(self.bodies):
+            raise ValueError(f"expected {len(self.bodies)} bodies")
+        tool = self._check_pose(mat(d.get("tool")).reshape(4, 4))
+        head = self._check_pose(mat(d.get("head")).reshape(4, 4))
+        ego = self._check_pose(mat(d.get("ego")).reshape(4, 4))
+        poses = [self._check_pose(mat(b).reshape(4, 4)) for b in bodies]
+        width = float(d.get("width", 0.0))
+        t = float(d.get("t", 0.0))
+        if not (math.isfinite(width) and math.isfinite(t)):
+            raise ValueError("non-finite width or time")
+        occ = d.get("occluder")
+        occluder = None
+        if occ is not None:
+            a = mat(occ, 19)
+            occluder = (self._check_pose(a[:16].reshape(4, 4)), np.abs(a[16:]))
+        held = int(d.get("held", -1))
+        self.tool, self.width, self.t, self.T_world_ego = tool, float(np.clip(width, 0, MAX_WIDTH)), t, ego
+        for i, (b, T) in enumerate(zip(self.bodies, poses, strict=True)):
+            b.pose = T
+            b.held = i == held
+        self.occluder = occluder
+        self.stage = int(np.clip(int(d.get("stage", 0)), 0, self.task.n_subgoals))
+        self.partial = bool(d.get("partial", False))
+        self._version += 1
+        self._head_cache = (self._version, head)
+        self._scene = None
+
     # Snapshots (the guided demonstrator tries candidate starts and comes back) -------------------
     def snapshot(self) -> dict:
         keep = ("seed", "layout", "t", "bodies", "tool", "width", "stage", "partial", "start_stage",
