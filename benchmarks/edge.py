@@ -135,6 +135,9 @@ def analyse(name, loss, max_wait_ms, frames, truth, metrics) -> dict[str, Any]:
         if sp > 0.05**2:
             tau.append(abs(float(np.dot(v, e)) / sp) * 1e3)
     recv_lat = [(rt - f.t_ns) / 1e6 for f, rt in frames if f.wrist_image is not None]
+    # the edge's clock estimate in each frame against the emulator's true offset at that instant
+    clock_err = [abs(f.clock_offset_ns - (off + (f.t_ns - anchor) * skew * 1e-6)) / 1e6 for f, _ in frames
+                 if not f.missing & Missing.CLOCK_UNSYNCED]
     m = metrics
     return {
         "condition": name, "loss": loss, "max_wait_ms": max_wait_ms, "frames": n,
@@ -147,6 +150,7 @@ def analyse(name, loss, max_wait_ms, frames, truth, metrics) -> dict[str, Any]:
         "edge_cost_ms": m["cost_ms"], "jpeg_ms": m["jpeg_ms"], "merge_ms": m["merge_ms"], "wait_ms": m["wait_ms"],
         "capture_to_send_ms": m["latency_ms"],
         "capture_to_receive_ms": {"p50": pct(recv_lat, 50), "p99": pct(recv_lat, 99)},
+        "clock_offset_error_ms": {"p50": pct(clock_err, 50), "p99": pct(clock_err, 99)},
         "merge_counts": m["merge_counts"],
         "clock": m["headset"].get("clock", {}),
         "emulator_truth": {"offset_ns": off, "skew_ppm": skew},
@@ -173,9 +177,9 @@ def table(results: list[dict[str, Any]]) -> str:
             ("capture-to-send p50 / p99, ms", *[f"{r['capture_to_send_ms']['p50']:.2f} / "
                                                f"{r['capture_to_send_ms']['p99']:.2f}" for r in results]),
             ("capture-to-receive p99, ms", *[f"{r['capture_to_receive_ms']['p99']:.2f}" for r in results]),
-            ("clock offset error, ms", *[f"{(r['clock'].get('offset_ns', 0) - r['emulator_truth']['offset_ns']) / 1e6:+.3f}"
-                                        for r in results]),
-            ("skew estimate, ppm (true 50)", *[f"{r['clock'].get('skew_ppm', float('nan')):.1f}" for r in results])]
+            ("clock offset error p50 / p99, ms", *[f"{r['clock_offset_error_ms']['p50']:.3f} / "
+                                                  f"{r['clock_offset_error_ms']['p99']:.3f}" for r in results]),
+            ("skew estimate at the end, ppm (true 50)", *[f"{r['clock'].get('skew_ppm', float('nan')):.1f}" for r in results])]
     widths = [max(len(str(row[i])) for row in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(str(c).ljust(w) for c, w in zip(row, widths, strict=True)) for row in rows]
     lines.insert(1, "-" * len(lines[0]))

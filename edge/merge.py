@@ -142,7 +142,7 @@ class Merger:
         if h is None:
             return None
         nat, ex = h.samples.latest(), h.exumi_samples.latest()
-        if nat is not None and (ex is None or h.last_packet_t >= ex[0] or now - ex[0] > 1e9):
+        if nat is not None and (ex is None or h.last_native_t >= ex[0] or now - ex[0] > 1e9):
             return h.samples, True
         if ex is not None:
             return h.exumi_samples, False

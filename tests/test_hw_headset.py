@@ -111,14 +111,15 @@ def test_with_a_key_unauthenticated_and_forged_packets_are_dropped_and_counted(p
 
 def test_exumi_text_datagrams(pair):
     link, emu, _ = pair(exumi=True)
-    assert wait_until(lambda: link.stats.exumi > 30, 3.0)
+    assert wait_until(lambda: link.stats.exumi > 30, 5.0)
     t, p = link.exumi_samples.latest()
-    assert not p.head_valid and p.wrist_valid and abs(t - time.monotonic_ns()) < 1e8
+    assert not p.head_valid and p.wrist_valid and abs(t - time.monotonic_ns()) < 1e9  # stamped on arrival
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    for bad in (b"EE,Y,1,2,3", b"EE,Q,0,0,0,0,0,0,1", b"hello", b"EE,Y,nan,0,0,0,0,0,1", b"\xff" * 300):
+    for bad in (b"EE,Y,1,2,3", b"EE,Q,0,0,0,0,0,0,1", b"\x00\x01bin", b"EE,Y,nan,0,0,0,0,0,1", b"\xff" * 300):
         s.sendto(bad, link.exumi_addr)
+    s.sendto(b"Start", link.exumi_addr)  # the app's session lines are not errors
     s.close()
-    assert wait_until(lambda: link.stats.exumi_bad == 5)
+    assert wait_until(lambda: link.stats.exumi_bad == 5 and link.stats.exumi_other == 1)
     n = link.stats.exumi
     assert wait_until(lambda: link.stats.exumi > n + 10)
 

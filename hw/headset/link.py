@@ -77,6 +77,7 @@ class HeadsetStats:
     packets: int = 0
     exumi: int = 0
     exumi_bad: int = 0
+    exumi_other: int = 0  # other text lines of the exUMI app, ignored
     duplicates: int = 0
     reordered: int = 0
     clock_jumps: int = 0
@@ -140,6 +141,7 @@ class HeadsetLink:
         self.errors = ErrorCounter("headset", logger=log)
         self.headset_addr: Addr | None = (cfg.address, cfg.guidance_port) if cfg.address else None
         self.last_packet_t = 0  # edge clock, any packet
+        self.last_native_t = 0  # edge clock, the last HeadsetPacket
         self.last_packet: HeadsetPacket | None = None
         self._clock_lock = threading.Lock()
         self._new_sync()
@@ -236,6 +238,7 @@ class HeadsetLink:
     def _on_packet(self, p: HeadsetPacket, recv_t: int) -> None:
         self.stats.packets += 1
         self.last_packet_t = recv_t
+        self.last_native_t = recv_t
         self._recv_times.append(recv_t)
         self._check_clock(p.t_ns, recv_t)
         latest = self.samples.latest()
@@ -290,6 +293,9 @@ class HeadsetLink:
                 return
             now = time.monotonic_ns()
             if not is_exumi(data):
+                if len(data) <= 256 and data.isascii() and data.decode("ascii").strip().isprintable():
+                    self.stats.exumi_other += 1  # exUMI's session messages (Start, Stop, WorldFrame...)
+                    continue
                 self.stats.exumi_bad += 1
                 self.errors.add("exumi", f"not an exUMI datagram from {addr[0]}")
                 continue
