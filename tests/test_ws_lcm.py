@@ -42,7 +42,8 @@ def test_daemon_republishes_on_the_bus(tmp_path):
     with daemon_thread(ws_config(tmp_path, port, session="bus", ingest={"lcm_url": BUS})):
         edge = EdgeSender(port)
         edge.send(Scene().frames(30), on=lambda k: 2 <= k < 27, period_s=0.01)
-        got = _collect(listener, 8, lambda g: any(getattr(r.msg, "event", "") == "accepted" for r in g))
+        got = _collect(listener, 8, lambda g: any(getattr(r.msg, "event", "") == "accepted" for r in g)
+                       and sum(1 for r in g if r.channel == EDGE_FRAME) >= 30)
         edge.close()
     listener.close()
     frames = [r for r in got if r.channel == EDGE_FRAME]

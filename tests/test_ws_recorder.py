@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-import os
+import json
 import random
+import shutil
 import subprocess
-import uuid
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
@@ -165,51 +167,20 @@ def test_hook_failure_does_not_lose_the_episode(tmp_path):
     assert store.catalog.episodes()[0].status == "accepted" and rec.stats.errors == 1
 
 
-@pytest.fixture
-def small_fs(tmp_path):
-    """A real 3 MiB filesystem (tmpfs), so the disk really fills."""
-    if os.geteuid() != 0:
-        pytest.skip("mounting a size-limited tmpfs needs root (CI and this machine run as root)")
-    mnt = tmp_path / f"small-{uuid.uuid4().hex[:6]}"
+def test_full_disk_stops_recording_cleanly_and_corrupts_nothing(tmp_path):
+    """On a real 3 MiB filesystem (a tmpfs in a private mount namespace, so it needs no root outside
+    and vanishes with the process), the disk fills mid-episode. The scenario and its checks run in
+    that namespace: tests/ws_diskfull.py."""
+    mnt = tmp_path / "small"
     mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mnt)], capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount tmpfs here: {r.stderr.strip()}")
-    try:
-        yield mnt
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], check=False)
-
-
-def test_full_disk_stops_recording_cleanly_and_corrupts_nothing(small_fs):
-    store, ev = Store(small_fs / "store", StoreConfig(reserve_mb=0.25, min_free_mb=0.3)), Events()
-    rec = Recorder(store, RecorderConfig(session="s"), FilterConfig(min_frames=5, min_duration_s=0.2),
-                   on_event=ev, background=False)
-    big = Scene(SceneConfig(width=320, height=240))  # ~30 kB per frame: the disk fills within ~90 frames
-    frames = list(big.frames(300))
-    _run(rec, "e", frames[:20], lambda k: True)  # a first episode, finished normally
-    _run(rec, "e", frames[20:22], lambda k: False, t0=20 * FRAME_NS)
-    _run(rec, "e", frames[22:], lambda k: True, t0=22 * FRAME_NS)
-    assert store.status.disk_full
-    rows = store.catalog.episodes()
-    assert [r.end_reason for r in rows] == ["stopped", "disk_full"]
-    full = rows[1]
-    assert full.interrupted and 10 < full.frames < 278 and full.status in ("accepted", "rejected")
-    for r in rows:
-        ok, why = store.verify(r.id)
-        assert ok, why
-    with store.load_episode(full.id) as ep:  # every frame that was stored is whole
-        assert [ep.wrist_jpeg(i) for i in range(len(ep))] == [f.wrist_image.data for f in frames[22:22 + len(ep)]]
-    kinds = ev.kinds()
-    assert kinds[:3] == ["started", "stopped", "accepted"] and kinds[3:5] == ["started", "interrupted"]
-    assert "disk full" in [e for _, e in ev.items if e.event == "interrupted"][0].detail
-    assert not list((small_fs / "store" / "recording").iterdir())
-    # a new press of the button is refused with a clear event, not a crash
-    n = len(ev.items)
-    rec.feed("e", replace(frames[0], recording=False, t_ns=frames[-1].t_ns + FRAME_NS, index=9999))
-    rec.feed("e", replace(frames[0], recording=True, t_ns=frames[-1].t_ns + 2 * FRAME_NS, index=10000))
-    assert [e.event for _, e in ev.items[n:]] == ["interrupted"] and "not recording" in ev.items[-1][1].detail
-    assert rec.state("e")[0] != "recording"
-    store.close()
-    again = Store(small_fs / "store", StoreConfig(reserve_mb=0.25, min_free_mb=0.3))
-    assert again.status.recovered == [] and again.catalog.count() == 2
+    script = Path(__file__).with_name("ws_diskfull.py")
+    inner = f"mount -t tmpfs -o size=3m tmpfs '{mnt}' && exec '{sys.executable}' '{script}' '{mnt}'"
+    if shutil.which("unshare") is None:
+        pytest.skip("needs unshare(1) to mount a size-limited tmpfs in a private mount namespace")
+    r = subprocess.run(["unshare", "-rm", "sh", "-c", inner], capture_output=True, text=True, timeout=120)
+    if r.returncode != 0 and "mount" in r.stderr and "ws_diskfull" not in r.stderr:
+        pytest.skip(f"cannot mount a tmpfs in a private namespace here: {r.stderr.strip()[:200]}")
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["end_reasons"] == ["stopped", "disk_full"] and res["disk_full"]
+    assert 10 < res["frames_when_full"] < 278 and res["all_verified"] and res["refused_event"]
