@@ -115,3 +115,34 @@ def test_slerp_takes_the_short_way_across_the_double_cover(traj):
     r.push(PERIOD, HeadsetPacket(t_ns=PERIOD, head=base, wrist=flipped))
     pr = pair_headset(r, PERIOD // 2, MergeConfig())
     assert quat_angle(np.asarray(pr.wrist.orientation), q) < 1e-6
+
+
+def test_exumi_stream_pairs_on_receive_time_without_clock_sync():
+    import socket
+    import time
+
+    from egoguide.edge.merge import Merger
+    from egoguide.hw.headset import HeadsetEmulator, HeadsetEmulatorConfig, HeadsetLink, HeadsetLinkConfig
+    from egoguide.protocol import Missing
+
+    link = HeadsetLink(HeadsetLinkConfig(bind=("127.0.0.1", 0), exumi_bind=("127.0.0.1", 0))).start()
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    emu = HeadsetEmulator(HeadsetEmulatorConfig(edge=link.local_addr, bind=("127.0.0.1", port), exumi=True,
+                                                exumi_port=link.exumi_addr[1])).start()
+    try:
+        end = time.monotonic() + 5
+        while link.stats.exumi < 40 and time.monotonic() < end:
+            time.sleep(0.02)
+        m = Merger(MergeConfig(), link, None)
+        t = time.monotonic_ns() - 30_000_000  # a frame from 30 ms ago: samples on both sides
+        f = m.merge(1, t, None)
+        want = Missing.WRIST_IMAGE | Missing.HEAD_POSE | Missing.HEAD_IMAGE | Missing.GRIPPER
+        assert Missing(f.missing) == want  # exUMI has no head; its time is ours, so no clock to sync
+        assert f.wrist_pose is not None and abs(f.pairing_error_ns) <= 8e6
+        assert m.counts["interpolated"] == 1
+    finally:
+        emu.stop()
+        link.stop()
