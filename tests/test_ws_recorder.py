@@ -184,3 +184,33 @@ def test_full_disk_stops_recording_cleanly_and_corrupts_nothing(tmp_path):
     res = json.loads(r.stdout.strip().splitlines()[-1])
     assert res["end_reasons"] == ["stopped", "disk_full"] and res["disk_full"]
     assert 10 < res["frames_when_full"] < 278 and res["all_verified"] and res["refused_event"]
+
+
+def test_a_flood_of_sender_ids_is_bounded(tmp_path):
+    store = Store(tmp_path, CFG)
+    rec = Recorder(store, RecorderConfig(session="s", max_rigs=2), background=False)
+    f = replace(next(Scene().frames(1)), recording=True)
+    rec.feed("a", f)
+    rec.feed("b", f)
+    for k in range(50):  # forged senders while both rigs record
+        rec.feed(f"forged-{k}", f)
+    assert set(rec.rigs) == {"a", "b"} and rec.stats.unknown_rig_dropped == 50
+    rec.feed("a", replace(f, recording=False, index=1, t_ns=f.t_ns + FRAME_NS))
+    rec.wait_idle()
+    rec.feed("c", f)  # the idle rig makes room for a new one
+    assert set(rec.rigs) == {"b", "c"}
+    rec.close()
+
+
+def test_a_frame_from_the_far_future_does_not_block_the_next_episode(tmp_path):
+    store = Store(tmp_path, CFG)
+    rec = Recorder(store, RecorderConfig(session="s"), background=False)
+    frames = [replace(f, recording=True) for f in Scene().frames(60)]
+    for f in frames[:25]:
+        rec.feed("e", f)
+    rec.feed("e", replace(frames[25], t_ns=2**62))  # a corrupt timestamp inside the episode
+    rec.feed("e", replace(frames[26], recording=False))
+    for f in frames[30:]:
+        rec.feed("e", f)  # the next button press
+    rec.close()
+    assert [r.frames for r in store.catalog.episodes()] == [26, 30]

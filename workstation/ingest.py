@@ -70,11 +70,17 @@ class Ingest:
         self.republish = republish
         self.prefix = channel_prefix
         self.links: dict[str, RigLink] = {}
+        self.max_links = max(1, recorder.config.max_rigs)
         self.stats = IngestStats()
 
-    def link(self, rig: str) -> RigLink:
+    def link(self, rig: str) -> RigLink | None:
         lk = self.links.get(rig)
         if lk is None:
+            if len(self.links) >= self.max_links:  # a flood of sender ids must not grow memory
+                old = min(self.links.values(), key=lambda x: x.last_recv_ns)
+                if self.recorder.state(old.rig)[0] == "recording":
+                    return None
+                del self.links[old.rig]
             lk = self.links[rig] = RigLink(rig)
         return lk
 
@@ -97,6 +103,9 @@ class Ingest:
             return
         rig = env.sender
         lk = self.link(rig)
+        if lk is None:
+            self.stats.ignored += 1
+            return
         if addr is not None:
             lk.addr, lk.transport = addr, transport
         lk.last_recv_ns = recv_t_ns

@@ -55,6 +55,8 @@ class RecorderConfig:
     silence_timeout_s: float = 2.0  # an edge silent this long during recording ends the episode
     max_episode_s: float = 1800.0  # a recording that never stops is cut here (kept, interrupted)
     guided: bool | None = None  # None: guided when a consumer says it is guiding that rig
+    max_rigs: int = 32  # senders tracked at once; frames from more are dropped (idle ones make room)
+    late_frame_s: float = 5.0  # a frame this much older than the last episode's end is no late straggler
 
     def session_name(self, wall: float) -> str:
         return self.session or time.strftime("session-%Y%m%d-%H%M%S", time.localtime(wall))
@@ -95,6 +97,7 @@ class RecorderStats:
     reordered: int = 0
     stale: int = 0
     refused_starts: int = 0
+    unknown_rig_dropped: int = 0  # frames from senders beyond max_rigs
     errors: int = 0
 
 
@@ -167,6 +170,12 @@ class Recorder:
         with self._lock:
             st = self.rigs.get(rig)
             if st is None:
+                if len(self.rigs) >= self.config.max_rigs and not self._evict_idle():
+                    self.stats.unknown_rig_dropped += 1
+                    if self.stats.unknown_rig_dropped in (1, 100, 10_000):
+                        log.warning("more than %d rigs: dropping frames from %r (%d dropped so far)",
+                                    self.config.max_rigs, rig, self.stats.unknown_rig_dropped)
+                    return
                 st = self.rigs[rig] = RigState(rig)
             if epoch is not None and st.epoch is not None and epoch != st.epoch and st.state == "recording":
                 self._end(st, "edge_restart", wall_s, "the edge restarted (new sender epoch)")
@@ -181,7 +190,7 @@ class Recorder:
             if st.state != "recording":
                 if st.refused:
                     return
-                if st.ended_t_ns is not None and frame.t_ns <= st.ended_t_ns:
+                if st.ended_t_ns is not None and 0 <= st.ended_t_ns - frame.t_ns <= self.config.late_frame_s * 1e9:
                     st.stale += 1  # a late frame of the episode that just ended: not a new episode
                     self.stats.stale += 1
                     return
@@ -252,6 +261,15 @@ class Recorder:
         self.stats.frames += 1
         if (now - st.start_recv_ns) / 1e9 > self.config.max_episode_s:
             self._end(st, "max_length", wall_s, f"longer than max_episode_s={self.config.max_episode_s:g}")
+
+    def _evict_idle(self) -> bool:
+        """Forget the rig that has been idle longest, to make room for a new one."""
+        idle = [st for st in self.rigs.values() if st.state == "idle"]
+        if not idle:
+            return False
+        old = min(idle, key=lambda st: st.last_recv_ns)
+        del self.rigs[old.rig]
+        return True
 
     def tick(self, now_ns: int | None = None, wall: float | None = None) -> None:
         """Ends episodes of rigs silent for longer than ``silence_timeout_s``."""
@@ -336,6 +354,8 @@ class Recorder:
             self.stats.errors += 1
             log.error("episode %s: could not store the filter decision: %s", row.id, e)
         self.last_decisions[row.id] = dec
+        while len(self.last_decisions) > 256:  # recent decisions only: a long session must not grow memory
+            self.last_decisions.pop(next(iter(self.last_decisions)))
         fresh = self.store.catalog.get(row.id) or row
         if event_first:
             self._emit(row.rig, event_first, row.id, task=row.task, partial=row.partial, frames=row.frames,
