@@ -164,3 +164,39 @@ def test_bad_config_is_a_clear_error(tmp_path):
     r = subprocess.run([sys.executable, "-m", "egoguide.cli.main", "workstation", "run", "--config", str(p)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "unknown filter settings: blur_threshold" in r.stderr
+
+
+def test_faults_over_udp_reordered_duplicated_missing_and_undecodable(tmp_path):
+    """What a flaky Wi-Fi link and a failing camera do to the frames, through the real socket path."""
+    import random
+
+    from egoguide.protocol import Missing
+    from egoguide.workstation.synthetic import SceneConfig
+
+    port = free_udp_port()
+    with daemon_thread(ws_config(tmp_path, port, session="faults")):
+        edge = EdgeSender(port)
+        good = [f for f in Scene().frames(40)]
+        order = list(range(1, 39))
+        rnd = random.Random(3)
+        for i in range(0, 36, 3):  # local reordering, as a Wi-Fi retry does
+            j = i + rnd.randrange(1, 3)
+            order[i], order[j] = order[j], order[i]
+        arrival = [good[0]] + [good[k] for k in order] + [good[7], good[20]]  # + duplicates
+        edge.send(arrival, on=lambda k: True)
+        edge.send([good[39]], on=lambda k: False)
+        bad = Scene(SceneConfig(seed=5, corrupt_jpeg_frames=set(range(5, 25)),
+                                drop={k: Missing.GRIPPER for k in range(30, 32)}))  # 5 %: tolerated
+        edge.send(bad.frames(41, start_index=100, t0_ns=2 * 10**12), on=lambda k: k < 40)
+        evs = edge.events(timeout=10, until="rejected")
+        edge.close()
+    assert [e.event for e in evs if e.event in ("accepted", "rejected")] == ["accepted", "rejected"]
+    store = Store(tmp_path / "state" / "store", readonly=True)
+    first, second = store.catalog.episodes()
+    with store.load_episode(first.id) as ep:
+        assert list(ep.index) == list(range(39)) and first.status == "accepted"
+        assert [ep.wrist_jpeg(i) for i in range(39)] == [f.wrist_image.data for f in good[:39]]
+    assert second.status == "rejected" and second.reason_codes == ["missing_wrist_image"]
+    assert "20 undecodable" in second.reasons[0]["detail"] and second.reasons[0]["frames"][:3] == [5, 6, 7]
+    with store.load_episode(second.id) as ep:  # kept as they arrived, for audit
+        assert ep.wrist_jpeg(5) is not None and ep.wrist_image(5) is None and ep.missing[31] & Missing.GRIPPER
