@@ -36,7 +36,7 @@ _BG_Q = np.int64(int(_TMAX * _SCALE) + 1)
 _CYL_BINS = 16
 
 # Special face ids (after all primitive slots): background, table (two checker colours), floor, black.
-_MAX_PRIMS = 1024
+_MAX_PRIMS = 128  # a tabletop scene has ~15; the colour table is rebuilt per scene, keep it small
 FID_BG = _MAX_PRIMS * SLOTS
 FID_TABLE0 = FID_BG + 1
 FID_TABLE1 = FID_BG + 2
@@ -67,6 +67,7 @@ def _local_normals() -> dict[int, np.ndarray]:
 
 
 _NORMALS = _local_normals()
+_NORMAL_TABLE = np.stack([_NORMALS[k] for k in (BOX, HOLLOW, CYLINDER)])  # (kind, SLOTS, 3)
 # Per-slot brightness: the inside of a container is darker (it gets less light), which also keeps its
 # floor from blending with its rim when seen from straight above.
 _SLOT_GAIN = np.ones((3, SLOTS))
@@ -116,10 +117,11 @@ class Scene:
             lut = np.zeros((_N_FIDS, 3), dtype=np.uint8)
             labels = np.zeros(_N_FIDS, dtype=np.int16)
             if n:
-                local = np.stack([_NORMALS[int(k)] for k in self.kinds])  # (n, SLOTS, 3)
-                world = np.einsum("nij,nsj->nsi", self.poses[:, :3, :3], local)
-                lam = np.clip(world @ self.light, 0.0, 1.0)
-                shade = (0.42 + 0.58 * lam) * _SLOT_GAIN[self.kinds.astype(np.intp)]
+                kinds = self.kinds.astype(np.intp)
+                # n · L = (R n_local) · L = n_local · (Rᵀ L): rotate the light, not the 32 normals.
+                light_local = np.einsum("nji,j->ni", self.poses[:, :3, :3], self.light)
+                lam = np.clip(np.einsum("nsj,nj->ns", _NORMAL_TABLE[kinds], light_local), 0.0, 1.0)
+                shade = (0.42 + 0.58 * lam) * _SLOT_GAIN[kinds]
                 cols = np.clip(self.colors[:, None, :] * shade[..., None], 0, 255).astype(np.uint8)
                 lut[: n * SLOTS] = cols.reshape(-1, 3)
                 labels[: n * SLOTS] = np.repeat(self.labels.astype(np.int16), SLOTS)

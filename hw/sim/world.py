@@ -444,7 +444,9 @@ class World:
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise ValueError("target tool pose must be a finite 4×4 matrix")
         out = np.eye(4)
-        out[:3, :3] = _orthonormalise(T[:3, :3])
+        R = T[:3, :3]
+        # Already a rotation (the usual case): keep it; otherwise project onto the nearest one (SVD).
+        out[:3, :3] = R if np.abs(R.T @ R - np.eye(3)).max() < 1e-9 and np.linalg.det(R) > 0 else _orthonormalise(R)
         out[:3, 3] = T[:3, 3]
         return out
 
