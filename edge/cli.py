@@ -71,6 +71,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     svc = Service("egoguide-edge")
     svc.install_signal_handlers()
     edge = EdgeService(cfg, key)
+    rc = 0
     try:
         edge.start()
     except (DeviceError, TransportError, OSError, ValueError) as e:
@@ -82,9 +83,20 @@ def cmd_run(args: argparse.Namespace) -> int:
             log.warning("not every device delivered data within %.0f s; starting degraded: %s",
                         cfg.edge.ready_timeout_s, edge.status_line())
         svc.ready(edge.status_line())
+        failures = 0
         while not svc.stopping:
-            edge.step()
-            edge.maybe_send_status()
+            try:
+                edge.step()
+                edge.maybe_send_status()
+                failures = 0
+            except Exception as e:  # noqa: BLE001 - one bad frame must not end the stream...
+                failures += 1
+                edge.errors.add("loop", f"{type(e).__name__}: {e}")
+                if failures >= 50:  # ... but a loop that keeps failing is broken: let systemd restart us
+                    log.exception("the frame loop failed %d times in a row; exiting", failures)
+                    rc = 1
+                    break
+                svc.wait(0.01)
             svc.tick(edge.status_line())
             if args.frames and edge.index >= args.frames:
                 svc.request_stop("frame count reached")
@@ -92,7 +104,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         edge.close()
         svc.stop(f"stopped after {edge.frames_sent} frames ({svc.stop_reason or 'done'})")
     log.info("edge stopped (%s) after %d frames", svc.stop_reason or "done", edge.frames_sent)
-    return 0
+    return rc
 
 
 def cmd_listen(args: argparse.Namespace) -> int:
