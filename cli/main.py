@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "dataset": ("egoguide.workstation.cli", "dataset tools: list, stats, filter, export (LeRobot), verify"),
     "replay": ("egoguide.workstation.cli", "feed a session log through the real recording pipeline"),
     "guidance": ("egoguide.workstation.guidance.cli", "guidance encoders and memories: check, inspect, rebuild"),
+    "sim": ("egoguide.hw.sim.cli", "the simulated world: tasks, snapshots, a simulated person at the headset"),
 }
 
 
