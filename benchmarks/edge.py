@@ -152,6 +152,8 @@ def analyse(name, loss, max_wait_ms, frames, truth, metrics) -> dict[str, Any]:
         "capture_to_receive_ms": {"p50": pct(recv_lat, 50), "p99": pct(recv_lat, 99)},
         "clock_offset_error_ms": {"p50": pct(clock_err, 50), "p99": pct(clock_err, 99)},
         "merge_counts": m["merge_counts"],
+        "headset_counts": {k: m["headset"].get(k) for k in ("packets", "duplicates", "reordered", "clock_jumps",
+                                                             "sync_replies")},
         "clock": m["headset"].get("clock", {}),
         "emulator_truth": {"offset_ns": off, "skew_ppm": skew},
     }
