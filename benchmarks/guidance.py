@@ -206,7 +206,26 @@ def _time_scoring(mems, idxs, refs, qs, pm, pq, reps):
     a, b = ours(), theirs()  # the two paths give the same novelty
     for sa, sb in zip(a[:4], b[:4], strict=True):
         assert abs(sa.novelty - float(sb[0])) < 1e-3, (sa, sb)
-    return timeit(ours, reps), timeit(theirs, reps), timeit(lambda: pm.score(pq), reps)
+    return interleaved([ours, theirs, lambda: pm.score(pq)], reps)
+
+
+def interleaved(fns, reps: int) -> list[dict[str, float]]:
+    """Time several functions in turn, round after round, so that load from other processes on a
+    shared machine hits them alike; medians and p99 per function."""
+    for f in fns:
+        f()
+    t: list[list[float]] = [[] for _ in fns]
+    for _ in range(reps):
+        for i, f in enumerate(fns):
+            t0 = time.perf_counter()
+            f()
+            t[i].append(time.perf_counter() - t0)
+    out = []
+    for ti in t:
+        a = np.array(ti) * 1e3
+        out.append({"p50_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)),
+                    "min_ms": float(a.min()), "reps": reps})
+    return out
 
 
 def bench_half_and_approx(n: int, d: int, reps: int) -> list[dict]:

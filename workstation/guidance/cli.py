@@ -36,8 +36,8 @@ def guidance_config(args: argparse.Namespace) -> Any:
 
         data = tomllib.loads(Path(args.config).read_text())
         for c in data.get("consumers", []):
-            if c.get("factory") == FACTORY:
-                opts = dict(c.get("options", {}))
+            if c.get("factory") == FACTORY:  # the daemon passes [consumers.options]; accept inline keys too
+                opts = dict(c.get("options") or {k: v for k, v in c.items() if k != "factory"})
                 opts.pop("session", None)
         if "guidance" in data:
             opts.update(data["guidance"])

@@ -52,7 +52,7 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 FORMAT = 1
-_CHUNK_ELEMS = 4 << 20  # similarities computed per chunk (b × rows), bounds temporary memory
+_CHUNK_ELEMS = 1 << 20  # similarities computed per chunk (b × rows): 4 MB temporaries at most
 
 
 class MemoryFormatError(RuntimeError):
@@ -387,7 +387,7 @@ class KnnMemory:
                 merged_rows.append(rows)
             new_top = topk_rows(np.concatenate([new_top, topk_rows(S, k)], axis=1), k)
         # among the new items themselves
-        self.rows.append(np.asarray(items, dtype=np.float32).reshape(b, -1))
+        self.rows.append(np.asarray(items).reshape(b, -1))
         W = self.rows.sims(q, n, n + b)
         np.fill_diagonal(W, -np.inf)
         if self.loo == "episode":
@@ -444,7 +444,8 @@ class KnnMemory:
                 fh.truncate(self._saved_rows * itemsize)  # drop a torn tail from an interrupted save
                 fh.seek(self._saved_rows * itemsize)
                 for s in range(self._saved_rows, n, 65536):
-                    fh.write(np.ascontiguousarray(self.rows.get(s, min(n, s + 65536))).tobytes())
+                    part = self.rows.get(s, min(n, s + 65536)).astype(self.rows.dtype_name, copy=False)
+                    fh.write(np.ascontiguousarray(part).tobytes())
                 fh.flush()
                 os.fsync(fh.fileno())
             gen = self._gen + 1
@@ -499,7 +500,7 @@ class KnnMemory:
         mem = cls(rows=rows, k=int(meta["k"]), min_items=int(meta.get("min_items", 20)), loo=meta["loo"],
                   name=meta.get("name", ""), params=dict(meta.get("params", {})))
         if n:
-            rows.append(raw.reshape(n, rows.width).astype(np.float32))
+            rows.append(raw.reshape(n, rows.width))
         mem._ensure_capacity(n)
         mem._top[:n] = top
         mem._kth[:n] = top.min(axis=1)

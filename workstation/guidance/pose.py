@@ -24,7 +24,7 @@ import numpy as np
 
 from egoguide.hw.geometry import quat_angle, quat_normalize
 
-from .knn import _CHUNK_ELEMS, AddStats, KnnMemory, MemoryFormatError, MemoryScore, RowStore, _atomic_json
+from .knn import AddStats, KnnMemory, MemoryFormatError, MemoryScore, RowStore, _atomic_json
 
 MIN_TRANSLATION_SCALE_M = 0.01
 MIN_ROTATION_SCALE_RAD = math.radians(2.0)
@@ -68,11 +68,14 @@ def estimate_scales(poses: np.ndarray) -> tuple[float, float]:
 
 
 class PoseRows(RowStore):
-    """(n, 7) float32 poses; sims = exp(−d) with fixed scales. Translations are stored relative to an
-    origin (the first poses' mean) so float32 keeps sub-millimetre resolution anywhere in the room."""
+    """Poses stored column-wise: positions (3, n) float64 relative to an origin (the first poses' mean)
+    and unit quaternions (4, n) float32, so the per-frame kernel is two small BLAS products over
+    contiguous rows; sims = exp(−d) with fixed scales."""
 
     kind = "pose"
     width = 7
+    dtype_name = "float64"  # as saved: world coordinates, exact
+    _COLS = 8192  # columns per step: temporaries stay in cache
 
     def __init__(self, scale_t: float, scale_r: float, origin: Sequence[float] = (0.0, 0.0, 0.0),
                  capacity: int = 1024) -> None:
@@ -80,7 +83,9 @@ class PoseRows(RowStore):
         self.scale_t = float(scale_t)
         self.scale_r = float(scale_r)
         self.origin = np.asarray(origin, np.float64).reshape(3)
-        self._buf = np.zeros((self.capacity, 7), np.float32)
+        self._pt = np.zeros((3, self.capacity), np.float64)
+        self._qt = np.zeros((4, self.capacity), np.float32)
+        self._pn = np.zeros(self.capacity, np.float64)  # ‖p‖², for ‖a−b‖² = ‖a‖² + ‖b‖² − 2a·b
 
     def params(self) -> dict[str, Any]:
         return {"scale_t": self.scale_t, "scale_r": self.scale_r, "origin": self.origin.tolist()}
@@ -89,46 +94,64 @@ class PoseRows(RowStore):
         return PoseRows(self.scale_t, self.scale_r, self.origin)
 
     def prepare(self, items: np.ndarray) -> np.ndarray:
+        """World-frame poses -> (B, 7) float64 with positions relative to the origin."""
         p = check_poses(items)
         p[:, :3] -= self.origin
-        return p.astype(np.float32)
+        return p
 
     def append(self, rows: np.ndarray) -> None:
-        # rows arrive in world coordinates, like queries
-        r = self.prepare(rows)
+        r = self.prepare(rows)  # rows arrive in world coordinates, like queries
         need = self.count + len(r)
         if need > self.capacity:
             cap = self._grow_to(need)
-            buf = np.zeros((cap, 7), np.float32)
-            buf[:self.count] = self._buf[:self.count]
-            self._buf, self.capacity = buf, cap
-        self._buf[self.count:need] = r
+            pt, qt, pn = np.zeros((3, cap)), np.zeros((4, cap), np.float32), np.zeros(cap)
+            pt[:, :self.count] = self._pt[:, :self.count]
+            qt[:, :self.count] = self._qt[:, :self.count]
+            pn[:self.count] = self._pn[:self.count]
+            self._pt, self._qt, self._pn, self.capacity = pt, qt, pn, cap  # readers keep the old ones
+        self._pt[:, self.count:need] = r[:, :3].T
+        self._qt[:, self.count:need] = r[:, 3:].T
+        self._pn[self.count:need] = np.sum(r[:, :3] ** 2, axis=1)
         self.count = need
 
     def sims(self, queries: np.ndarray, start: int, stop: int) -> np.ndarray:
-        buf = self._buf
-        rows = buf[start:stop]
+        pt, qt, pn = self._pt, self._qt, self._pn
+        qp = np.ascontiguousarray(queries[:, :3], dtype=np.float64)
+        qq = np.ascontiguousarray(queries[:, 3:], dtype=np.float32)
+        qn = np.sum(qp * qp, axis=1)[:, None]
         out = np.empty((len(queries), stop - start), np.float32)
-        step = max(1, _CHUNK_ELEMS // 4 // max(stop - start, 1))
-        inv_t = np.float32(1.0 / self.scale_t)
+        inv_t2 = 1.0 / self.scale_t ** 2
         inv_r = np.float32(2.0 / self.scale_r)  # θ = 2·acos|q·q'|
-        for s in range(0, len(queries), step):
-            q = queries[s:s + step]
-            dt = (q[:, None, :3] - rows[None, :, :3]) * inv_t
-            d2 = np.einsum("bcx,bcx->bc", dt, dt)
-            dot = np.abs(q[:, 3:] @ rows[:, 3:].T)
+        for s in range(start, stop, self._COLS):
+            e = min(stop, s + self._COLS)
+            # translation term in float64: a repeated position keeps distance ~0 (no cancellation)
+            dt2 = qp @ pt[:, s:e]
+            dt2 *= -2.0
+            dt2 += qn
+            dt2 += pn[None, s:e]
+            np.maximum(dt2, 0.0, out=dt2)
+            dt2 *= inv_t2
+            o = out[:, s - start:e - start]
+            dot = qq @ qt[:, s:e]
+            np.abs(dot, out=dot)
             np.minimum(dot, 1.0, out=dot)
-            ang = np.arccos(dot) * inv_r
-            d2 += ang * ang
-            np.sqrt(d2, out=d2)
-            np.negative(d2, out=d2)
-            np.exp(d2, out=out[s:s + step])
+            np.arccos(dot, out=dot)
+            dot *= inv_r
+            dot *= dot
+            dot += dt2
+            np.sqrt(dot, out=dot)
+            np.negative(dot, out=dot)
+            np.exp(dot, out=o)
         return out
 
     def get(self, start: int, stop: int) -> np.ndarray:
-        out = self._buf[start:stop].astype(np.float64)
-        out[:, :3] += self.origin
-        return out.astype(np.float32)
+        out = np.empty((stop - start, 7), np.float64)
+        out[:, :3] = self._pt[:, start:stop].T + self.origin
+        out[:, 3:] = self._qt[:, start:stop].T
+        return out
+
+    def nbytes(self) -> int:
+        return self.count * (3 * 8 + 4 * 4)
 
 
 class PoseMemory:
