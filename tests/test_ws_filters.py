@@ -107,3 +107,26 @@ def test_unknown_settings_are_refused():
         FilterConfig.from_dict({"blur": 3})
     with pytest.raises(ValueError, match="modalities"):
         FilterConfig.from_dict({"required": ["wrist_imag"]})
+
+
+def test_metrics_computed_while_recording_give_the_same_decision(tmp_path):
+    import time as _t
+
+    from egoguide.workstation.filters import LiveMetrics, MetricsWorker
+
+    store, ep = _episode(tmp_path, blur_frames=set(range(0, 20)), dark_frames={30, 31})
+    live, worker = LiveMetrics(2), MetricsWorker()
+    for i in range(len(ep)):
+        for view in ("wrist", "head"):
+            worker.submit(live, int(ep.index[i]), int(ep.t_ns[i]), view, ep.jpeg(view, i))
+    end = _t.monotonic() + 10
+    while len(live.values) < 2 * len(ep) and _t.monotonic() < end:
+        _t.sleep(0.01)
+    worker.stop()
+    assert len(live.values) == 2 * len(ep)
+    with_live = evaluate(ep, live=live)
+    cold = evaluate(ep)
+    assert with_live.reason_dicts == cold.reason_dicts and not cold.accepted
+    half = LiveMetrics(2)  # only some frames done in time: the rest is computed at the decision
+    half.values = dict(list(live.values.items())[::2])
+    assert evaluate(ep, live=half).reason_dicts == cold.reason_dicts

@@ -190,34 +190,89 @@ def _pool() -> ThreadPoolExecutor:
         return _POOL
 
 
-def compute_metrics(ep: Episode, views: list[str], reduce: int = 2, stride: int = 1) -> ImageMetrics:
+class LiveMetrics:
+    """Image metrics of one episode computed while it records, so the decision after the stop does
+    not wait for hundreds of JPEG decodes. Keyed by (frame index, capture time, view); whatever is not
+    done by the time the filters run is computed then."""
+
+    def __init__(self, reduce: int) -> None:
+        self.reduce = reduce
+        self.values: dict[tuple[int, int, str], tuple[float, float, int]] = {}
+        self.closed = False
+
+
+class MetricsWorker:
+    """One background thread computing LiveMetrics from a bounded queue. Never blocks the caller: when
+    the queue is full the frame is left for the filters to do."""
+
+    def __init__(self, max_queue: int = 1024) -> None:
+        import queue
+
+        self._q: Any = queue.Queue(maxsize=max_queue)
+        self._queue_mod = queue
+        self.skipped = 0
+        self._thread = threading.Thread(target=self._run, name="filter-metrics", daemon=True)
+        self._thread.start()
+
+    def submit(self, live: LiveMetrics, index: int, t_ns: int, view: str, data: bytes) -> None:
+        try:
+            self._q.put_nowait((live, index, t_ns, view, data))
+        except self._queue_mod.Full:
+            self.skipped += 1
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            live, index, t_ns, view, data = item
+            if not live.closed:
+                live.values[(index, t_ns, view)] = _one(data, live.reduce)
+
+    def stop(self) -> None:
+        self._q.put(None)
+        self._thread.join(timeout=5)
+
+
+def compute_metrics(ep: Episode, views: list[str], reduce: int = 2, stride: int = 1,
+                    live: LiveMetrics | None = None) -> ImageMetrics:
     n = len(ep)
     m = ImageMetrics(reduce, stride, {}, {}, {})
     idx = list(range(0, n, stride))
+    known = live.values if live is not None and live.reduce == reduce else {}
+    index, t_ns = ep.index, ep.t_ns
     for v in views:
         blur = np.full(n, np.nan, np.float32)
         bright = np.full(n, np.nan, np.float32)
         dec = np.full(n, -1, np.int8)
-        jpegs = [ep.jpeg(v, i) for i in idx]
-        chunk = max(1, len(idx) // 8)
-        parts = [list(range(k, min(k + chunk, len(idx)))) for k in range(0, len(idx), chunk)]
+        todo = []
+        for i in idx:
+            got = known.get((int(index[i]), int(t_ns[i]), v))
+            if got is not None:
+                blur[i], bright[i], dec[i] = got
+            else:
+                todo.append(i)
+        jpegs = [ep.jpeg(v, i) for i in todo]
+        chunk = max(1, len(todo) // 8)
+        parts = [list(range(k, min(k + chunk, len(todo)))) for k in range(0, len(todo), chunk)]
         results = list(_pool().map(lambda ks, js=jpegs: [_one(js[k], reduce) for k in ks], parts))
         for ks, rs in zip(parts, results, strict=True):
             for k, (b, br, d) in zip(ks, rs, strict=True):
-                i = idx[k]
+                i = todo[k]
                 blur[i], bright[i], dec[i] = b, br, d
         m.blur[v], m.brightness[v], m.decodable[v] = blur, bright, dec
     return m
 
 
-def metrics_for(ep: Episode, cfg: FilterConfig, cache_dir: Path | None) -> ImageMetrics:
+def metrics_for(ep: Episode, cfg: FilterConfig, cache_dir: Path | None,
+                live: LiveMetrics | None = None) -> ImageMetrics:
     views = list(cfg.image_views)
     path = cache_dir / f"{ep.id}.npz" if cache_dir is not None else None
     if path is not None and path.exists():
         m = ImageMetrics.load(path, cfg.image_reduce, cfg.image_stride, len(ep), views)
         if m is not None:
             return m
-    m = compute_metrics(ep, views, cfg.image_reduce, cfg.image_stride)
+    m = compute_metrics(ep, views, cfg.image_reduce, cfg.image_stride, live)
     if path is not None:
         try:
             m.save(path)
@@ -254,7 +309,7 @@ def _longest_gap_s(absent: np.ndarray, t_ns: np.ndarray, period_s: float) -> tup
 
 
 def evaluate(ep: Episode, cfg: FilterConfig | None = None, metrics: ImageMetrics | None = None,
-             cache_dir: Path | None = None) -> Decision:
+             cache_dir: Path | None = None, live: LiveMetrics | None = None) -> Decision:
     cfg = cfg or FilterConfig()
     reasons: list[Reason] = []
     n = len(ep)
@@ -282,7 +337,7 @@ def evaluate(ep: Episode, cfg: FilterConfig | None = None, metrics: ImageMetrics
 
     # (4) image metrics first: undecodable JPEGs count as a missing image
     views = [v for v in cfg.image_views]
-    m = metrics if metrics is not None else (metrics_for(ep, cfg, cache_dir) if views else None)
+    m = metrics if metrics is not None else (metrics_for(ep, cfg, cache_dir, live) if views else None)
     undecodable: dict[str, np.ndarray] = {}
     if m is not None:
         for v in views:

@@ -30,7 +30,7 @@ from typing import Any
 from egoguide.protocol import EdgeFrame, RecorderEvent
 
 from .consumers import FrameConsumer
-from .filters import Decision, FilterConfig, evaluate
+from .filters import Decision, FilterConfig, LiveMetrics, MetricsWorker, evaluate
 from .store import Episode, EpisodeRow, EpisodeWriter, Store, StoreFullError
 
 log = logging.getLogger(__name__)
@@ -83,6 +83,7 @@ class RigState:
     reordered: int = 0
     stale: int = 0
     last_episode: str = ""
+    live: LiveMetrics | None = None  # image metrics computed while recording
 
 
 @dataclass
@@ -120,6 +121,10 @@ class Recorder:
         self._lock = threading.RLock()
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="finalise") if background else None
         self._futures: set[Future[Any]] = set()
+        # Blur/brightness metrics are computed while recording (a background thread, a bounded
+        # queue), so the accept/reject after the stop comes quickly; anything left is done then.
+        self._metrics = MetricsWorker() if background and self.filters.image_views \
+            and self.filters.image_stride == 1 else None
         self.last_decisions: dict[str, Decision] = {}
         try:
             store.catalog.add_session(self.session, socket.gethostname(), {"recorder": _cfg_dict(self.config),
@@ -222,6 +227,7 @@ class Recorder:
         st.state, st.writer, st.episode_id = "recording", w, eid
         st.task, st.partial, st.start_recv_ns = frame.task, bool(frame.partial), now
         st.seen, st.first_t_ns, st.last_t_ns = set(), None, None
+        st.live = LiveMetrics(self.filters.image_reduce) if self._metrics is not None else None
         self.stats.episodes_started += 1
         log.info("rig %s: recording episode %s (task %r%s)", st.rig, eid, frame.task,
                  ", partial" if frame.partial else "")
@@ -255,6 +261,11 @@ class Recorder:
             st.refused = True
             return
         st.seen.add(key)
+        if st.live is not None and self._metrics is not None:
+            for view in self.filters.image_views:
+                img = frame.wrist_image if view == "wrist" else frame.head_image
+                if img is not None:
+                    self._metrics.submit(st.live, key[0], key[1], view, img.data)
         st.last_t_ns = frame.t_ns if st.last_t_ns is None else max(st.last_t_ns, frame.t_ns)
         st.first_t_ns = frame.t_ns if st.first_t_ns is None else min(st.first_t_ns, frame.t_ns)
         st.frames_total += 1
@@ -305,7 +316,8 @@ class Recorder:
         end = {"reason": reason, "detail": detail, "wall_time": wall_s, "duplicates": st.duplicates,
                "reordered": st.reordered}
         st.duplicates = st.reordered = 0
-        job = (st.rig, w, end, eid)
+        live, st.live = st.live, None
+        job = (st.rig, w, end, eid, live)
         if self._pool is None:
             self._finalise(*job)
         else:
@@ -313,7 +325,8 @@ class Recorder:
             self._futures.add(fut)
             fut.add_done_callback(self._futures.discard)
 
-    def _finalise(self, rig: str, w: EpisodeWriter, end: dict[str, Any], eid: str) -> None:
+    def _finalise(self, rig: str, w: EpisodeWriter, end: dict[str, Any], eid: str,
+                  live: LiveMetrics | None = None) -> None:
         try:
             row = self.store.finalize(w, end)
         except Exception as e:
@@ -327,7 +340,10 @@ class Recorder:
         if row is None:
             log.info("episode %s had no frame: nothing kept", eid)
         else:
-            self.decide(row)
+            self.decide(row, live=live)
+        if live is not None:
+            live.closed = True
+            live.values.clear()
         self._to_idle(rig, eid)
 
     def _to_idle(self, rig: str, eid: str) -> None:
@@ -336,7 +352,8 @@ class Recorder:
             if st is not None and st.state == "stopped" and st.last_episode == eid:
                 st.state = "idle"
 
-    def decide(self, row: EpisodeRow, event_first: str | None = None) -> Decision | None:
+    def decide(self, row: EpisodeRow, event_first: str | None = None,
+               live: LiveMetrics | None = None) -> Decision | None:
         """Run the filters on a finalised episode, record the decision, send accepted/rejected and,
         when accepted, hand the downsampled episode to the hooks and consumers."""
         try:
@@ -345,7 +362,7 @@ class Recorder:
             self.stats.errors += 1
             log.error("episode %s cannot be read for filtering: %s", row.id, e)
             return None
-        dec = evaluate(ep, self.filters, cache_dir=self.store.metrics_dir)
+        dec = evaluate(ep, self.filters, cache_dir=self.store.metrics_dir, live=live)
         mem = ep.downsample(self.filters.memory_rate_hz) if dec.accepted else None
         try:
             self.store.catalog.set_decision(row.id, dec.accepted, dec.reason_dicts, dec.config,
@@ -418,6 +435,8 @@ class Recorder:
         self.wait_idle(timeout=None)
         if self._pool is not None:
             self._pool.shutdown(wait=True)
+        if self._metrics is not None:
+            self._metrics.stop()
 
 
 def _safe_call(fn: Callable[..., Any], *args: Any, default: Any = None) -> Any:
