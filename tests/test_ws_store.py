@@ -168,6 +168,16 @@ def test_log_without_frames_is_removed(tmp_path):
     assert not rep.kept and store2.catalog.count() == 0 and not list(store2.recording_dir.iterdir())
 
 
+@pytest.mark.parametrize("content", [b"", R.MAGIC, R.MAGIC + b"\x05\x00"], ids=["empty", "magic", "torn-head"])
+def test_logs_cut_before_their_first_record_are_removed(tmp_path, content):
+    store = Store(tmp_path, CFG)
+    (store.recording_dir / "s1-x-0001.eglog").write_bytes(content)
+    store.close()
+    store2 = Store(tmp_path, CFG)
+    [rep] = store2.status.recovered
+    assert not rep.kept and rep.frames == 0 and not list(store2.recording_dir.iterdir())
+
+
 def test_finalised_file_is_not_an_unfinished_log():
     with pytest.raises(R.RecordError):
         Episode.open(__file__)

@@ -15,6 +15,7 @@ import errno
 import hashlib
 import logging
 import math
+import mmap
 import os
 import threading
 import time
@@ -108,11 +109,12 @@ class EpisodeWriter:
 
     @classmethod
     def reopen(cls, path: Path, meta: dict[str, Any], good_end: int, frames: list[R.FrameRecord],
-               prefix: bytes) -> EpisodeWriter:
-        """An existing log cut back to ``good_end`` (its first bytes are ``prefix``), open for appending."""
+               prefix_hash: Any) -> EpisodeWriter:
+        """An existing log cut back to ``good_end`` (``prefix_hash``: sha256 of those bytes), open for
+        appending."""
         w = cls.__new__(cls)
         w.path, w.meta, w.fsync_interval_s = Path(path), dict(meta), 0.5
-        w._lock, w._frames, w._hash = threading.Lock(), list(frames), hashlib.sha256(prefix)
+        w._lock, w._frames, w._hash = threading.Lock(), list(frames), prefix_hash
         w._dirty, w._last_sync, w.closed, w.bytes_written = False, time.monotonic(), False, 0
         w.fd = os.open(path, os.O_WRONLY | os.O_CLOEXEC)
         os.ftruncate(w.fd, good_end)
@@ -277,6 +279,58 @@ class Recovered:
     discarded_bytes: int = 0
 
 
+def _read_log(path: Path) -> dict[str, Any]:
+    """Scan a log through a read-only memory map (a long episode is gigabytes: never read it whole).
+    Returns plain values only, so no view into the map outlives the call."""
+    out: dict[str, Any] = {"size": 0, "final_meta": None, "meta": {}, "frames": [], "bad_frames": 0,
+                           "good_end": 0, "error": "empty file", "hash": hashlib.sha256()}
+    with open(path, "rb") as fh:
+        size = os.fstat(fh.fileno()).st_size
+        out["size"] = size
+        if size == 0:
+            return out
+        mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+    try:
+        buf = memoryview(mm)
+        try:
+            if R.read_trailer(buf) is not None:  # finalised but not yet renamed when we stopped
+                res = R.scan(buf)
+                if res.records and res.records[-1].type == R.INDEX:
+                    out["final_meta"], _ = R.unpack_index(res.records[-1].payload)
+                    _hash_range(out["hash"], buf, size)
+                    out["good_end"], out["error"] = size, ""
+                    del res
+                    return out
+                del res
+            res = R.scan(buf, stop_at_index=False)
+            r = None
+            for r in res.records:
+                if r.type == R.META and not out["meta"]:
+                    out["meta"] = r.json()
+                elif r.type == R.FRAME:
+                    try:
+                        out["frames"].append(R.unpack_frame(r.payload, r.payload_off))
+                    except R.RecordError:
+                        out["bad_frames"] += 1
+            out["good_end"], out["error"] = res.good_end, res.error
+            del res, r
+            _hash_range(out["hash"], buf, out["good_end"])
+        finally:
+            buf.release()
+    finally:
+        try:
+            mm.close()
+        except BufferError:  # a view is still referenced somewhere; the GC closes the map later
+            pass
+    return out
+
+
+def _hash_range(h: Any, buf: memoryview, end: int, step: int = 8 * 1024 * 1024) -> None:
+    for a in range(0, end, step):
+        with buf[a:min(a + step, end)] as part:
+            h.update(part)
+
+
 def recover_log(path: Path, dest: Path, now_wall: float | None = None) -> Recovered:
     """Turn an unfinished log into a finalised episode marked recovered.
 
@@ -284,45 +338,27 @@ def recover_log(path: Path, dest: Path, now_wall: float | None = None) -> Recove
     file is cut off (its size is reported) and the note says where and why recovery stopped.
     """
     path = Path(path)
-    size = path.stat().st_size
-    with open(path, "rb") as fh:
-        data = fh.read()
-    buf = memoryview(data)
-    if R.read_trailer(buf) is not None:  # finalised but not yet renamed when we stopped
-        res = R.scan(buf)
-        idx = res.records[-1] if res.records and res.records[-1].type == R.INDEX else None
-        if idx is not None:
-            meta, _ = R.unpack_index(idx.payload)
-            os.replace(path, dest)
-            fsync_dir(dest.parent)
-            return Recovered(dest, meta["frames"], "log was finalised; completed the rename", True, meta,
-                             hashlib.sha256(data).hexdigest(), size)
-    res = R.scan(buf, stop_at_index=False)
-    meta: dict[str, Any] = {}
-    frames: list[R.FrameRecord] = []
-    bad_frames = 0
-    for r in res.records:
-        if r.type == R.META and not meta:
-            meta = r.json()
-        elif r.type == R.FRAME:
-            try:
-                frames.append(R.unpack_frame(r.payload, r.payload_off))
-            except R.RecordError:
-                bad_frames += 1
-    if not meta:
-        meta = {"id": path.stem}
-    good_end = res.good_end
-    if res.error:
-        note = (f"recovered {len(frames)} frames; {res.error}: recovery stops at the last good record "
+    scan = _read_log(path)
+    size = scan["size"]
+    if scan["final_meta"] is not None:
+        meta = scan["final_meta"]
+        os.replace(path, dest)
+        fsync_dir(dest.parent)
+        return Recovered(dest, meta["frames"], "log was finalised; completed the rename", True, meta,
+                         scan["hash"].hexdigest(), size)
+    meta = scan["meta"] or {"id": path.stem}
+    frames: list[R.FrameRecord] = scan["frames"]
+    good_end, error = scan["good_end"], scan["error"]
+    if error:
+        note = (f"recovered {len(frames)} frames; {error}: recovery stops at the last good record "
                 f"(byte {good_end} of {size}, {size - good_end} bytes dropped)")
     else:
         note = f"recovered {len(frames)} frames; the log ended on a whole record"
-    if bad_frames:
-        note += f"; {bad_frames} malformed frame records skipped"
-    del buf
+    if scan["bad_frames"]:
+        note += f"; {scan['bad_frames']} malformed frame records skipped"
     if not frames:
-        return Recovered(None, 0, note, not res.error, meta, discarded_bytes=size - good_end)
-    w = EpisodeWriter.reopen(path, meta, good_end, frames, data[:good_end])
+        return Recovered(None, 0, note, not error, meta, discarded_bytes=size - good_end)
+    w = EpisodeWriter.reopen(path, meta, good_end, frames, scan["hash"])
     try:
         end = {"reason": "recovered", "note": note, "wall_time": now_wall if now_wall is not None else time.time()}
         final = close_log(w, frames, end, {"recovered": True, "recovery_note": note})
@@ -332,5 +368,5 @@ def recover_log(path: Path, dest: Path, now_wall: float | None = None) -> Recove
     os.replace(path, dest)
     fsync_dir(dest.parent)
     fsync_dir(path.parent)
-    return Recovered(dest, final["frames"], note, not res.error, final, w._hash.hexdigest(), w.offset,
+    return Recovered(dest, final["frames"], note, not error, final, w._hash.hexdigest(), w.offset,
                      size - good_end)
