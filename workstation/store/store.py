@@ -288,21 +288,38 @@ class Store:
         return self.catalog.episodes(**filters)
 
     def verify(self, episode_id: str) -> tuple[bool, str]:
-        """Check an episode file against its catalog checksum and every record's CRC."""
+        """Check an episode file against its catalog checksum and every record's CRC (streamed: an
+        episode can be gigabytes)."""
+        import mmap
+
         row = self.catalog.get(episode_id)
         if row is None:
             return False, "not in the catalog"
         p = self.root / row.path
         try:
-            data = p.read_bytes()
-        except OSError as e:
+            if row.sha256 and file_sha256(p) != row.sha256:
+                return False, "sha256 does not match the catalog"
+            with open(p, "rb") as fh:
+                mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        except (OSError, ValueError) as e:
             return False, f"cannot read {p}: {e}"
-        if row.sha256 and hashlib.sha256(data).hexdigest() != row.sha256:
-            return False, "sha256 does not match the catalog"
-        res = R.scan(memoryview(data))
-        if res.error:
-            return False, res.error
-        if not res.records or res.records[-1].type != R.INDEX or R.read_trailer(memoryview(data)) is None:
+        try:
+            buf = memoryview(mm)
+            try:
+                res = R.scan(buf)
+                ok_index = bool(res.records) and res.records[-1].type == R.INDEX and R.read_trailer(buf) is not None
+                err = res.error
+                del res
+            finally:
+                buf.release()
+        finally:
+            try:
+                mm.close()
+            except BufferError:
+                pass
+        if err:
+            return False, err
+        if not ok_index:
             return False, "no index"
         return True, f"{row.frames} frames ok"
 
@@ -341,8 +358,7 @@ class Store:
             except (OSError, R.RecordError) as e:
                 log.error("episode file %s is unreadable: %s", p, e)
                 continue
-            data = p.read_bytes()
-            self._index(Finalized(p, meta["frames"], len(data), hashlib.sha256(data).hexdigest(), meta), {})
+            self._index(Finalized(p, meta["frames"], p.stat().st_size, file_sha256(p), meta), {})
             log.warning("episode %s was finalised but not in the catalog: indexed it", p.stem)
         for row in self.catalog.episodes(status="recording", finalized=False):
             if not self.log_path(row.id).exists() and not self.episode_path(row.id).exists():
@@ -366,6 +382,16 @@ class Store:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def file_sha256(path: Path, chunk: int = 8 * 1024 * 1024) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while True:
+            b = fh.read(chunk)
+            if not b:
+                return h.hexdigest()
+            h.update(b)
 
 
 _META_COLUMNS = ("rig", "task", "session", "scene", "operator", "partial", "guided", "started_at")
