@@ -1,17 +1,24 @@
-"""The v1 envelope: msgpack map, fixed key order, optional trailing HMAC-SHA256 tag (SPEC.md §2).
+"""The v1 envelope: a msgpack map with a fixed key order and an optional trailing HMAC-SHA256 tag.
 
-    {"v": [1, 0], "type": "EdgeFrame", "src": "edge-01", "epoch": 1234, "seq": 42,
+    {"v": [1, 0], "type": "EdgeFrame", "src": "edge-01", "epoch": 1718000000000000, "seq": 42,
      "t": 1700000000000000000, "clk": "edge", "body": {...}, "tag": <32 bytes>}
 
-The tag, when present, is the last entry, and covers every byte of the encoding before the 32 tag
-bytes. That lets a sender compute it in one pass and a receiver verify it without re-serialising.
+The tag, when present, is the last entry and covers every byte of the encoding before the 32 tag
+bytes (SPEC.md §3). A sender computes it in one pass; a receiver with a key checks it *before* it
+parses anything, so unauthenticated bytes never reach msgpack.
+
+``decode``/``decode_envelope`` raise ``ProtocolError`` (a subclass per cause, see errors.py) for every
+bad input and nothing else: msgpack's own exceptions, Unicode errors, stack-depth errors and anything
+else it may raise are wrapped.
 """
 
 from __future__ import annotations
 
 import hashlib
 import hmac
-import os
+import operator
+import struct
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -29,17 +36,30 @@ from .errors import (
 )
 from .limits import DEFAULT_LIMITS, Limits
 from .messages import MESSAGE_TYPES
+from .schema import BLOB_PLACEHOLDER
 
 PROTOCOL_MAJOR = 1
 PROTOCOL_MINOR = 0
 SPEC_VERSION = f"{PROTOCOL_MAJOR}.{PROTOCOL_MINOR}"
 TAG_LEN = 32
-_TAG_PREFIX = b"\xa3tag\xc4\x20"  # fixstr "tag" then bin8 of length 32
-_PLACEHOLDER = b"\x00" * TAG_LEN
+TAG_PREFIX = b"\xa3tag\xc4\x20"  # fixstr "tag", then the bin8 header of a 32-byte value
+ENVELOPE_KEYS = ("v", "type", "src", "epoch", "seq", "t", "clk", "body")
+_ENVELOPE_GET = operator.itemgetter(*ENVELOPE_KEYS)
+_TYPES = MESSAGE_TYPES  # (msgpack yields ints >= -2^63, so t needs only its upper bound checked)
+_MAX_ID = 9223372036854775807  # seq and epoch: 0 .. 2^63-1 (C#: long, never negative)
+_INT64_MIN = -9223372036854775808
+_new = object.__new__
+_setattr = object.__setattr__
+_sha256 = hashlib.sha256
+_hmac_digest = hmac.digest
+_compare = hmac.compare_digest
+_unpackb = msgpack.unpackb
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Envelope:
+    """One decoded message with its envelope fields."""
+
     msg: Any
     sender: str
     seq: int
@@ -52,13 +72,47 @@ class Envelope:
 
     @property
     def type(self) -> str:
-        return self.msg.TYPE
+        return self.msg.TYPE  # type: ignore[no-any-return]
 
 
-def _key_bytes(key: bytes | str | None) -> bytes | None:
-    if key is None or key == b"" or key == "":
+def _key_bytes(key: bytes | bytearray | str | None) -> bytes | None:
+    if key is None or len(key) == 0:
         return None
     return key.encode() if isinstance(key, str) else bytes(key)
+
+
+# One Packer per thread: reusing it saves about half a microsecond per message over msgpack.packb.
+_local = threading.local()
+
+
+def _packer() -> msgpack.Packer:
+    try:
+        return _local.packer  # type: ignore[no-any-return]
+    except AttributeError:
+        _local.packer = msgpack.Packer(use_bin_type=True)
+        return _local.packer  # type: ignore[no-any-return]
+
+
+def _pack(env: dict[str, Any]) -> bytes:
+    """Pack with this thread's Packer; an integer msgpack cannot hold (beyond int64/uint64) is a FieldError."""
+    try:
+        return _packer().pack(env)  # type: ignore[no-any-return]
+    except OverflowError:
+        raise FieldError("an integer field is outside the int64 range") from None
+
+
+def _bad_envelope(sender: Any, seq: Any, t: Any, clock: Any, epoch: Any, minor: Any) -> FieldError:
+    if type(sender) is not str:
+        return FieldError("envelope: sender must be a string")
+    if type(clock) is not str:
+        return FieldError("envelope: clock must be a string")
+    if type(seq) is not int or not (0 <= seq <= _MAX_ID):
+        return FieldError(f"envelope: seq must be an integer in 0..2^63-1, got {seq!r}")
+    if type(epoch) is not int or not (0 <= epoch <= _MAX_ID):
+        return FieldError(f"envelope: epoch must be an integer in 0..2^63-1, got {epoch!r}")
+    if type(minor) is not int or not (0 <= minor <= 255):
+        return FieldError(f"envelope: minor version must be in 0..255, got {minor!r}")
+    return FieldError(f"envelope: t must be int64 nanoseconds, got {t!r}")
 
 
 def encode(
@@ -72,110 +126,232 @@ def encode(
     epoch: int = 0,
     minor: int = PROTOCOL_MINOR,
 ) -> bytes:
-    """Encode ``msg`` in an envelope. With ``key``, append an HMAC-SHA256 tag."""
+    """Encode ``msg`` in an envelope. With ``key``, append an HMAC-SHA256 tag.
+
+    Raises ``TypeError`` for an object that is not a protocol message and a ``ProtocolError`` subclass
+    for a field a receiver would refuse (wrong type, NaN/inf, non-unit quaternion, image size that does
+    not match its JPEG, out-of-range or unknown enumerated value). Size limits are not applied here.
+    """
     try:
-        body = msg._to_body(msg)
+        to_wire = msg._to_wire
+        tname = msg.TYPE
     except AttributeError:
         raise TypeError(f"{type(msg).__name__} is not a protocol message") from None
-    env = {
-        "v": [PROTOCOL_MAJOR, minor],
-        "type": msg.TYPE,
-        "src": sender,
-        "epoch": epoch,
-        "seq": seq,
-        "t": time.time_ns() if t_ns is None else t_ns,
-        "clk": clock,
-        "body": body,
-    }
+    blobs: list[bytes] = []
+    body = to_wire(msg, blobs)
+    if t_ns is None:
+        t_ns = time.time_ns()
+    if not (type(sender) is str and type(clock) is str and type(seq) is int and type(t_ns) is int
+            and type(epoch) is int and type(minor) is int and 0 <= seq <= _MAX_ID and 0 <= epoch <= _MAX_ID
+            and _INT64_MIN <= t_ns <= _MAX_ID and 0 <= minor <= 255):
+        raise _bad_envelope(sender, seq, t_ns, clock, epoch, minor)
+    env = {"v": [1, minor], "type": tname, "src": sender, "epoch": epoch, "seq": seq, "t": t_ns,
+           "clk": clock, "body": body}
+    if key is None or not key:
+        try:
+            packed = _local.packer.pack(env)
+        except (AttributeError, OverflowError):  # no Packer in this thread yet, or an int out of range
+            packed = _pack(env)
+        if not blobs:
+            return packed  # type: ignore[no-any-return]
+        chunks = _splice(packed, blobs)
+        if chunks is not None:
+            return b"".join(chunks)
+        env["body"] = msg._to_body(msg)  # the placeholder turned up elsewhere too: pack the plain body
+        return _pack(env)
     k = _key_bytes(key)
-    if k is None:
-        return msgpack.packb(env, use_bin_type=True)
-    env["tag"] = _PLACEHOLDER
-    data = msgpack.packb(env, use_bin_type=True)
-    head = memoryview(data)[:-TAG_LEN]
-    return bytes(head) + hmac.new(k, head, hashlib.sha256).digest()
+    env["tag"] = _TAG_PLACEHOLDER
+    packed = _pack(env)
+    chunks = _splice(packed, blobs) if blobs else [packed]
+    if chunks is None:
+        env["body"] = msg._to_body(msg)
+        chunks = [_pack(env)]
+    # The tag covers every byte before its own 32; feed the chunks to the HMAC without joining them.
+    chunks[-1] = chunks[-1][:-TAG_LEN]
+    h = hmac.new(k, None, _sha256)  # type: ignore[arg-type]
+    for c in chunks:
+        h.update(c)
+    chunks.append(h.digest())
+    return b"".join(chunks)
 
 
-def _unpack(data: bytes, limits: Limits) -> Any:
-    n = len(data)
-    lim = min(n, limits.max_message_bytes)
-    try:
-        return msgpack.unpackb(
-            data,
-            raw=False,
-            strict_map_key=True,
-            use_list=True,
-            max_str_len=min(lim, max(limits.max_string * 4, 1024)),
-            max_bin_len=lim,
-            max_array_len=min(lim, limits.max_list),
-            max_map_len=min(lim, limits.max_map),
-            max_ext_len=0,
-        )
-    except msgpack.ExtraData:
-        raise ProtocolError("trailing bytes after the message") from None
-    except ValueError as e:
-        text = str(e)
+_TAG_PLACEHOLDER = bytes(TAG_LEN)
+_BLOB_MARK = b"\xc4\x10" + BLOB_PLACEHOLDER  # how msgpack packs the placeholder (bin8, 16 bytes)
+
+
+_BIN16 = struct.Struct(">BH").pack
+_BIN32 = struct.Struct(">BI").pack
+
+
+def _splice(packed: bytes, blobs: list[bytes]) -> list[bytes] | None:
+    """Replace each packed placeholder by the bin header and bytes of its blob, in order.
+
+    The pieces are joined once by the caller, so each large byte string is copied once instead of
+    twice (into msgpack's buffer, then out of it). None if the placeholder count does not match (it
+    also occurs in some other value), in which case the caller packs the plain body instead.
+    """
+    parts = packed.split(_BLOB_MARK)
+    if len(parts) != len(blobs) + 1:
+        return None
+    out = [parts[0]]
+    i = 1
+    for blob in blobs:  # blobs are >= BLOB_MIN (2 KiB) long: bin16 or bin32
+        n = len(blob)
+        out += (_BIN16(0xC5, n) if n < 0x10000 else _BIN32(0xC6, n), blob, parts[i])
+        i += 1
+    return out
+
+
+def _no_ext(code: int, data: bytes) -> Any:
+    raise FieldError(f"msgpack extension type {code} is not used by this protocol")
+
+
+def _unpack_error(e: Exception, n: int) -> ProtocolError:
+    """Map whatever msgpack raised to the ProtocolError subclass for its cause."""
+    if isinstance(e, ProtocolError):
+        return e
+    if isinstance(e, msgpack.ExtraData):
+        return ProtocolError("trailing bytes after the message")
+    text = str(e)
+    if isinstance(e, ValueError):
         if "incomplete" in text or "insufficient" in text:
-            raise TruncatedError(f"truncated message ({n} bytes)") from None
-        if "exceeds max" in text or "exceeds" in text:
-            raise OversizeError(f"a field exceeds its limit: {text}") from None
-        raise ProtocolError(f"malformed msgpack: {text}") from None
-    except Exception as e:  # FormatError, StackError, TypeError (unhashable key) ... all bad input
-        raise ProtocolError(f"malformed msgpack: {type(e).__name__}: {e}") from None
+            return TruncatedError(f"truncated message ({n} bytes)")
+        if "exceeds max" in text:
+            return OversizeError(f"a value exceeds its limit: {text[:200]}")
+    # msgpack documents that unpack may raise other types too (FormatError, StackError, TypeError,
+    # UnicodeDecodeError, ...): all of them mean bad input.
+    return ProtocolError(f"malformed msgpack: {type(e).__name__}: {text[:200]}")
+
+
+def _map_count(data: bytes) -> int:
+    """The entry count the first byte(s) declare, or -1 if ``data`` does not start with a map."""
+    b0 = data[0]
+    if 0x80 <= b0 <= 0x8F:
+        return b0 & 0x0F
+    if b0 == 0xDE and len(data) >= 3:
+        return (data[1] << 8) | data[2]
+    if b0 == 0xDF and len(data) >= 5:
+        return int.from_bytes(data[1:5], "big")
+    return -1
+
+
+def _envelope_error(env: dict[str, Any], data: bytes, limits: Limits) -> ProtocolError | None:
+    """Why the fast-path test refused ``env``, or None if it is acceptable after all (slow path)."""
+    v = env.get("v")
+    if type(v) is not list or len(v) != 2 or type(v[0]) is not int or type(v[1]) is not int \
+            or v[0] < 0 or v[1] < 0:
+        return VersionError("envelope: missing or malformed version 'v' (expected [major, minor])")
+    if v[0] != PROTOCOL_MAJOR:
+        return VersionError(
+            f"protocol major version {v[0]} is not supported (this side speaks {SPEC_VERSION})")
+    for k in ENVELOPE_KEYS:
+        if k not in env:
+            return FieldError(f"envelope: missing required key {k!r}")
+    tname = env["type"]
+    if type(tname) is not str:
+        return FieldError("envelope: type must be a string")
+    if tname not in MESSAGE_TYPES:
+        return UnknownTypeError(f"unknown message type {tname[:64]!r}")
+    src, clk, seq, epoch, t = env["src"], env["clk"], env["seq"], env["epoch"], env["t"]
+    if type(src) is not str:
+        return FieldError("envelope: src (sender id) must be a string")
+    if len(src) > limits.max_sender_id:
+        return OversizeError(f"envelope: sender id of {len(src)} chars > limit {limits.max_sender_id}")
+    if type(clk) is not str:
+        return FieldError("envelope: clk (clock id) must be a string")
+    if len(clk) > limits.max_sender_id:
+        return OversizeError(f"envelope: clock id of {len(clk)} chars > limit {limits.max_sender_id}")
+    if type(seq) is not int or not (0 <= seq <= _MAX_ID):
+        return FieldError("envelope: seq must be an integer in 0..2^63-1")
+    if type(epoch) is not int or not (0 <= epoch <= _MAX_ID):
+        return FieldError("envelope: epoch must be an integer in 0..2^63-1")
+    if type(t) is not int or not (_INT64_MIN <= t <= _MAX_ID):
+        return FieldError("envelope: t must be int64 nanoseconds")
+    if _map_count(data) != len(env):
+        return FieldError("envelope: duplicate keys")
+    return None  # e.g. a map16 envelope (more than 15 entries: a newer minor version's extra keys)
+
+
+class _EnvelopeBuilder:
+    """Same slots as Envelope without the frozen __setattr__ (see types._ImageBuilder)."""
+
+    __slots__ = ("msg", "sender", "seq", "t_ns", "clock", "epoch", "version", "authenticated", "size")
 
 
 def decode_envelope(
     data: bytes | bytearray | memoryview, key: bytes | str | None = None, limits: Limits = DEFAULT_LIMITS
 ) -> Envelope:
-    """Decode and validate one message. Raises ``ProtocolError`` (a subclass per cause) on bad input."""
-    if not isinstance(data, bytes):
+    """Decode and validate one message. Raises ``ProtocolError`` (a subclass per cause) on bad input.
+
+    With ``key``, the message must carry a valid tag (checked before parsing). Without one, a tag that
+    is present is checked for form only and ``authenticated`` is False.
+    """
+    if type(data) is not bytes:
+        if not isinstance(data, bytearray | memoryview):
+            raise TypeError(f"decode needs bytes, got {type(data).__name__}")
         data = bytes(data)
     n = len(data)
     if n == 0:
         raise TruncatedError("empty message")
     if n > limits.max_message_bytes:
         raise OversizeError(f"message of {n} bytes > limit {limits.max_message_bytes}")
-    env = _unpack(data, limits)
-    if type(env) is not dict:
-        raise ProtocolError("envelope is not a map")
-    v = env.get("v")
-    if type(v) is not list or len(v) < 2 or type(v[0]) is not int or type(v[1]) is not int:
-        raise VersionError("envelope: missing or malformed version 'v'")
-    if v[0] != PROTOCOL_MAJOR:
-        raise VersionError(f"protocol major version {v[0]} is not supported (this side speaks {SPEC_VERSION})")
-    tname = env.get("type")
-    cls = MESSAGE_TYPES.get(tname) if type(tname) is str else None
-    if cls is None:
-        raise UnknownTypeError(f"unknown message type {tname!r}")
-    src, seq, t, clk = env.get("src", ""), env.get("seq"), env.get("t"), env.get("clk", "")
-    epoch = env.get("epoch", 0)
-    if type(src) is not str or len(src) > limits.max_sender_id:
-        raise FieldError(f"envelope: sender id must be a string of at most {limits.max_sender_id} chars")
-    if type(clk) is not str or len(clk) > limits.max_sender_id:
-        raise FieldError("envelope: clock id must be a short string")
-    if type(seq) is not int or seq < 0 or seq >= 2**64:
-        raise FieldError("envelope: seq must be an unsigned integer")
-    if type(t) is not int or not (-(2**63) <= t < 2**64):
-        raise FieldError("envelope: timestamp 't' must be integer nanoseconds")
-    if type(epoch) is not int or not (0 <= epoch < 2**32):
-        raise FieldError("envelope: epoch must be a uint32")
-    tag = env.get("tag")
     authenticated = False
-    k = _key_bytes(key)
-    if tag is not None:
-        if type(tag) is not bytes or len(tag) != TAG_LEN or data[-TAG_LEN:] != tag \
-                or data[-TAG_LEN - len(_TAG_PREFIX):-TAG_LEN] != _TAG_PREFIX:
-            raise AuthError("envelope: tag malformed or not the last entry")
+    if key is not None:
+        k = _key_bytes(key)
         if k is not None:
-            want = hmac.new(k, memoryview(data)[:-TAG_LEN], hashlib.sha256).digest()
-            if not hmac.compare_digest(want, tag):
+            if n < TAG_LEN + 7 or data[-TAG_LEN - 6:-TAG_LEN] != TAG_PREFIX:
+                raise AuthError("envelope: missing HMAC tag but a key is configured")
+            if not _compare(_hmac_digest(k, memoryview(data)[:-TAG_LEN], "sha256"), data[-TAG_LEN:]):
                 raise AuthError("envelope: bad HMAC tag (wrong key or altered message)")
             authenticated = True
-    elif k is not None:
+    # A declared array/map length makes msgpack pre-allocate, so it is capped by the bytes present too.
+    al, ml = limits.max_list, limits.max_map
+    try:
+        env = _unpackb(data, raw=False, strict_map_key=True, max_str_len=limits._str_bytes,  # type: ignore[attr-defined]
+                       max_bin_len=n, max_array_len=al if al < n else n, max_map_len=ml if ml < n else n,
+                       max_ext_len=0, ext_hook=_no_ext)
+    except Exception as e:  # every failure of msgpack is bad input
+        raise _unpack_error(e, n) from None
+    if type(env) is not dict:
+        raise ProtocolError(f"envelope is not a map (got {type(env).__name__})")
+    # Fast path: one combined test of a well-formed envelope; _envelope_error explains a refusal.
+    try:
+        v, tname, src, epoch, seq, t, clk, body = _ENVELOPE_GET(env)
+        cls = _TYPES.get(tname) if type(tname) is str else None
+    except KeyError:
+        cls = None
+    ms = limits.max_sender_id
+    if not (cls is not None and type(v) is list and len(v) == 2 and v[0] == 1 and type(v[0]) is int
+            and type(v[1]) is int and v[1] >= 0
+            and type(src) is str and len(src) <= ms and type(clk) is str and len(clk) <= ms
+            and type(seq) is int and 0 <= seq <= _MAX_ID and type(epoch) is int and 0 <= epoch <= _MAX_ID
+            and type(t) is int and t <= _MAX_ID and data[0] == 0x80 + len(env)):
+        err = _envelope_error(env, data, limits)
+        if err is not None:
+            raise err
+        v, tname, src, epoch, seq, t, clk, body = _ENVELOPE_GET(env)
+        cls = _TYPES[tname]
+    if "tag" in env:
+        # The tag must be the last entry: its key and bin8 header sit right before the final 32 bytes.
+        tag = env["tag"]
+        if type(tag) is not bytes or len(tag) != TAG_LEN or data[-TAG_LEN - 6:-TAG_LEN] != TAG_PREFIX \
+                or data[-TAG_LEN:] != tag:
+            raise AuthError("envelope: tag malformed or not the last entry")
+    elif authenticated:  # the trailing bytes looked like a tag but the envelope has none
         raise AuthError("envelope: missing HMAC tag but a key is configured")
-    body = env.get("body")
-    msg = cls._from_body(body, limits, tname)
-    return Envelope(msg, src, seq, t, clk, epoch, (v[0], v[1]), authenticated, n)
+    msg = cls._from_body(body, limits, tname)  # type: ignore[attr-defined]
+    out: Any = _new(_EnvelopeBuilder)
+    out.msg = msg
+    out.sender = src
+    out.seq = seq
+    out.t_ns = t
+    out.clock = clk
+    out.epoch = epoch
+    out.version = (PROTOCOL_MAJOR, v[1])
+    out.authenticated = authenticated
+    out.size = n
+    out.__class__ = Envelope
+    return out  # type: ignore[no-any-return]
 
 
 def decode(
@@ -185,24 +361,39 @@ def decode(
     return decode_envelope(data, key, limits).msg
 
 
+_last_epoch = 0
+_epoch_lock = threading.Lock()
+
+
 def new_epoch() -> int:
-    """A random per-process epoch, so a restarted sender's sequence numbers start a new window."""
-    return int.from_bytes(os.urandom(4), "little")
+    """A fresh epoch for this process: wall-clock microseconds, strictly increasing within the process.
+
+    Receivers treat a higher epoch from a sender id as that sender having restarted (SPEC.md §3.3), so
+    epochs must grow across restarts; wall-clock time does that without any state on disk.
+    """
+    global _last_epoch
+    with _epoch_lock:
+        e = max(time.time_ns() // 1000, _last_epoch + 1)
+        _last_epoch = e
+        return e
 
 
 class Encoder:
     """Stamps outgoing messages for one sender: sequence numbers, clock id, epoch and key."""
 
     def __init__(self, sender: str, clock: str, key: bytes | str | None = None, epoch: int | None = None,
-                 clock_ns=time.monotonic_ns) -> None:
+                 clock_ns: Any = time.monotonic_ns) -> None:
         self.sender = sender
         self.clock = clock
         self.key = _key_bytes(key)
         self.epoch = new_epoch() if epoch is None else epoch
         self.seq = 0
         self._now = clock_ns
+        self._lock = threading.Lock()  # one sender may be used from several threads
 
     def encode(self, msg: Any, t_ns: int | None = None) -> bytes:
-        self.seq += 1
-        return encode(msg, self.key, sender=self.sender, seq=self.seq,
+        with self._lock:
+            self.seq += 1
+            seq = self.seq
+        return encode(msg, self.key, sender=self.sender, seq=seq,
                       t_ns=self._now() if t_ns is None else t_ns, clock=self.clock, epoch=self.epoch)

@@ -24,5 +24,12 @@ class Limits:
     max_reassembly_bytes: int = 32 * 1024 * 1024  # memory held by partial messages, in all
     reassembly_timeout_s: float = 0.5  # a partial message older than this is dropped
 
+    def __post_init__(self) -> None:
+        for name, value in self.__dict__.items():
+            if isinstance(value, int | float) and not value > 0:
+                raise ValueError(f"Limits.{name} must be positive, got {value!r}")
+        # msgpack's string cap is in UTF-8 bytes (up to 4 per character); computed once, used per decode.
+        object.__setattr__(self, "_str_bytes", max(self.max_string, self.max_sender_id, 256) * 4)
+
 
 DEFAULT_LIMITS = Limits()

@@ -10,8 +10,7 @@ import enum
 from dataclasses import dataclass, field
 from typing import Any
 
-
-from .schema import build_codec, one_of, register_struct, rng
+from .schema import build_codec, one_of, register_struct, rng, wire_encoder
 from .types import Image, Pose
 
 MESSAGE_TYPES: dict[str, type] = {}
@@ -25,6 +24,7 @@ def message(name: str):
         enc, dec = build_codec(cls)
         cls._to_body = staticmethod(enc)  # type: ignore[attr-defined]
         cls._from_body = staticmethod(dec)  # type: ignore[attr-defined]
+        cls._to_wire = staticmethod(wire_encoder(cls))  # type: ignore[attr-defined]  # the codec's fast path
         if name in MESSAGE_TYPES:
             raise RuntimeError(f"duplicate message type {name}")
         MESSAGE_TYPES[name] = cls

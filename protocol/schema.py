@@ -1,14 +1,28 @@
-"""A small schema layer: dataclass fields -> wire converters, built once per class from type hints.
+"""The schema layer: each message dataclass gets a generated body encoder and decoder.
 
-Bodies are msgpack maps keyed by field name (SPEC.md §3), so a newer minor version can add fields
-(with defaults) that older readers ignore. Each supported annotation gets a converter pair; the
-decode converter validates as it converts, so an accepted message is always a valid one.
+Bodies are msgpack maps keyed by field name (SPEC.md §4), so a newer minor version can add fields
+(with defaults) that older readers ignore. At registration time we read the class's type hints and
+write one flat Python function per direction with ``exec`` — every field's type check, limit check
+and range check inlined, constructing the frozen dataclass with ``object.__new__`` and one ``__dict__``
+assignment instead of its keyword ``__init__``. That keeps a decode within a small factor of bare
+``msgpack.unpackb`` while still validating every field (goal in issue 2: encode+decode ≤ 1.5× msgpack).
+
+The decoder validates as it converts, so an accepted message is always a valid one. The encoder runs
+the same type, finiteness, quaternion, image-header, range and choice checks (they are cheap), so a
+sender learns of a bad value at ``encode``; it does not apply size ``Limits``, which are each
+receiver's own configuration.
+
+Supported field types: ``int`` (int64), ``float`` (float64, finite), ``bool``, ``str``, ``bytes``,
+``Pose``, ``Image``, ``np.ndarray``, ``list[T]``, ``dict[str, T]``, another registered dataclass, and
+``T | None`` of any of these (omitted on the wire when None).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import operator
+import os
 import types
 import typing
 from collections.abc import Callable
@@ -16,214 +30,615 @@ from typing import Any
 
 import numpy as np
 
+from . import types as _types
 from .errors import FieldError, NonFiniteError, OversizeError
-from .limits import Limits
-from .types import Image, Pose, array_from_wire, array_to_wire
+from .limits import DEFAULT_LIMITS, Limits
+from .types import (
+    Image,
+    Pose,
+    array_from_wire,
+    array_to_wire,
+    image_from_wire,
+    image_to_wire,
+    pose_from_wire,
+    pose_to_wire,
+    to_float,
+)
 
-INT64_MIN, INT64_MAX = -(2**63), 2**64 - 1  # uint64 allowed for sequence numbers and timestamps
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 
-Decoder = Callable[[Any, Limits, str], Any]
-Encoder = Callable[[Any], Any]
+BodyEncoder = Callable[..., dict[str, Any]]
+BodyDecoder = Callable[[Any, Limits, str], Any]
 
-_STRUCTS: dict[type, tuple[Encoder, Decoder]] = {}
+_STRUCTS: dict[type, tuple[BodyEncoder, BodyEncoder, BodyDecoder]] = {}
+_MISSING = object()
 
 
-def _dec_int(v: Any, lim: Limits, name: str) -> int:
-    if type(v) is not int:
-        raise FieldError(f"{name}: expected an integer, got {type(v).__name__}")
+# Error paths (never on the accepting path, so they may be slow and chatty) --------------------------
+def _short(x: Any) -> str:
+    r = repr(x)
+    return r if len(r) <= 40 else r[:37] + "..."
+
+
+def _bad_type(x: Any, name: str, want: str) -> typing.NoReturn:
+    raise FieldError(f"{name}: expected {want}, got {type(x).__name__}")
+
+
+def _bad_int(x: Any, name: str) -> typing.NoReturn:
+    if type(x) is not int:
+        _bad_type(x, name, "an integer")
+    raise FieldError(f"{name}: integer {x} outside the int64 range")
+
+
+def _nonfinite(name: str) -> typing.NoReturn:
+    raise NonFiniteError(f"{name}: NaN or infinite value")
+
+
+def _dec_float_slow(x: Any, name: str) -> float:
+    if type(x) is int:  # an integer where a float is expected is accepted (some encoders shorten 0.0)
+        return float(x)
+    if type(x) is float:
+        _nonfinite(name)
+    _bad_type(x, name, "a number")
+
+
+def _enc_int_slow(x: Any, name: str) -> int:
+    if type(x) is bool or isinstance(x, np.bool_):
+        _bad_type(x, name, "an integer")
+    try:
+        v = operator.index(x)  # int subclasses (IntFlag) and numpy integers
+    except TypeError:
+        _bad_type(x, name, "an integer")
+    if not (INT64_MIN <= v <= INT64_MAX):
+        _bad_int(v, name)
     return v
 
 
-def _dec_float(v: Any, lim: Limits, name: str) -> float:
-    t = type(v)
-    if t is float:
-        if not math.isfinite(v):
-            raise NonFiniteError(f"{name}: NaN or infinite value")
-        return v
-    if t is int:
-        return float(v)
-    raise FieldError(f"{name}: expected a number, got {t.__name__}")
+def _enc_bool_slow(x: Any, name: str) -> bool:
+    if isinstance(x, np.bool_):
+        return bool(x)
+    _bad_type(x, name, "a boolean")
 
 
-def _dec_bool(v: Any, lim: Limits, name: str) -> bool:
-    if type(v) is not bool:
-        raise FieldError(f"{name}: expected a boolean, got {type(v).__name__}")
-    return v
+def _enc_bytes_slow(x: Any, name: str) -> bytes:
+    if isinstance(x, bytearray | memoryview):
+        return bytes(x)
+    _bad_type(x, name, "bytes")
 
 
-def _dec_str(v: Any, lim: Limits, name: str) -> str:
-    if type(v) is not str:
-        raise FieldError(f"{name}: expected a string, got {type(v).__name__}")
-    if len(v) > lim.max_string:
-        raise OversizeError(f"{name}: string of {len(v)} chars > limit {lim.max_string}")
-    return v
+def _enc_str_slow(x: Any, name: str) -> str:
+    if isinstance(x, str):  # a str subclass (StrEnum) travels as its plain value
+        return str.__str__(x)
+    _bad_type(x, name, "a string")
 
 
-def _dec_bytes(v: Any, lim: Limits, name: str) -> bytes:
-    if type(v) is not bytes:
-        raise FieldError(f"{name}: expected bytes, got {type(v).__name__}")
-    if len(v) > lim.max_array_bytes:
-        raise OversizeError(f"{name}: {len(v)} bytes > limit {lim.max_array_bytes}")
-    return v
+def _enc_seq_slow(x: Any, name: str) -> list[Any]:
+    if isinstance(x, np.ndarray) and x.ndim == 1:
+        return x.tolist()
+    _bad_type(x, name, "a list")
 
 
-def _ident(v: Any) -> Any:
-    return v
+def _long(what: str, n: int, limit: int, name: str) -> typing.NoReturn:
+    raise OversizeError(f"{name}: {what} of {n} > limit {limit}")
 
 
-def _converters(tp: Any) -> tuple[Encoder, Decoder]:
-    """Encoder/decoder for one annotation."""
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        if len(args) != 1:
-            raise TypeError(f"unsupported union {tp}")
-        enc, dec = _converters(args[0])
-
-        def dec_opt(v: Any, lim: Limits, name: str) -> Any:
-            return None if v is None else dec(v, lim, name)
-
-        def enc_opt(v: Any) -> Any:
-            return None if v is None else enc(v)
-
-        return enc_opt, dec_opt
-    if tp is int:
-        return _ident, _dec_int
-    if tp is float:
-        return float, _dec_float
-    if tp is bool:
-        return bool, _dec_bool
-    if tp is str:
-        return _ident, _dec_str
-    if tp is bytes:
-        return bytes, _dec_bytes
-    if tp is Pose:
-        return Pose.to_list, Pose.from_list
-    if tp is Image:
-        return Image.to_wire, Image.from_wire
-    if tp is np.ndarray:
-        return array_to_wire, array_from_wire
-    if origin is list:
-        (item,) = typing.get_args(tp)
-        ienc, idec = _converters(item)
-
-        def dec_list(v: Any, lim: Limits, name: str) -> list[Any]:
-            if type(v) is not list:
-                raise FieldError(f"{name}: expected a list, got {type(v).__name__}")
-            if len(v) > lim.max_list:
-                raise OversizeError(f"{name}: list of {len(v)} > limit {lim.max_list}")
-            return [idec(x, lim, f"{name}[{i}]") for i, x in enumerate(v)]
-
-        def enc_list(v: Any) -> list[Any]:
-            return [ienc(x) for x in v]
-
-        return enc_list, dec_list
-    if origin is dict:
-        kt, vt = typing.get_args(tp)
-        if kt is not str:
-            raise TypeError("maps must have string keys")
-        venc, vdec = _converters(vt)
-
-        def dec_map(v: Any, lim: Limits, name: str) -> dict[str, Any]:
-            if type(v) is not dict:
-                raise FieldError(f"{name}: expected a map, got {type(v).__name__}")
-            if len(v) > lim.max_map:
-                raise OversizeError(f"{name}: map of {len(v)} > limit {lim.max_map}")
-            return {_dec_str(k, lim, f"{name} key"): vdec(x, lim, f"{name}[{k!r}]") for k, x in v.items()}
-
-        def enc_map(v: Any) -> dict[str, Any]:
-            return {k: venc(x) for k, x in v.items()}
-
-        return enc_map, dec_map
-    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
-        if tp not in _STRUCTS:
-            register_struct(tp)
-        return _STRUCTS[tp]
-    raise TypeError(f"unsupported field type {tp!r}")
+def _missing(name: str, field: str) -> typing.NoReturn:
+    raise FieldError(f"{name}: missing required field {field!r}")
 
 
-@dataclasses.dataclass(frozen=True)
-class FieldSpec:
-    name: str
-    encode: Encoder
-    decode: Decoder
-    required: bool
-    optional: bool  # None allowed (omitted on the wire)
-    default: Any
-    check: Callable[[Any, str], None] | None = None
+def _out_of_range(x: Any, name: str, lo: Any, hi: Any) -> typing.NoReturn:
+    raise FieldError(f"{name}: {x} outside [{lo}, {hi}]")
 
 
-def _specs(cls: type) -> list[FieldSpec]:
-    hints = typing.get_type_hints(cls)
-    out = []
-    for f in dataclasses.fields(cls):
-        if f.name.startswith("_"):
-            continue
-        tp = hints[f.name]
-        enc, dec = _converters(tp)
-        optional = typing.get_origin(tp) in (typing.Union, types.UnionType)
-        has_default = f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
-        default = (
-            f.default if f.default is not dataclasses.MISSING
-            else (f.default_factory if f.default_factory is not dataclasses.MISSING else None)
-        )
-        check = f.metadata.get("check") if f.metadata else None
-        out.append(FieldSpec(f.name, enc, dec, not has_default and not optional, optional, default, check))
-    return out
+def _not_one_of(x: Any, name: str, allowed: tuple[str, ...]) -> typing.NoReturn:
+    raise FieldError(f"{name}: {_short(x)} is not one of {', '.join(allowed)}")
 
 
-def build_codec(cls: type) -> tuple[Callable[[Any], dict[str, Any]], Callable[[Any, Limits, str], Any]]:
-    specs = _specs(cls)
-    names = frozenset(s.name for s in specs)
-
-    def encode(obj: Any) -> dict[str, Any]:
-        d: dict[str, Any] = {}
-        for s in specs:
-            v = getattr(obj, s.name)
-            if v is None:
-                continue  # optional fields travel only when present
-            d[s.name] = s.encode(v)
-        return d
-
-    def decode(v: Any, lim: Limits, name: str) -> Any:
-        if type(v) is not dict:
-            raise FieldError(f"{name}: expected a map, got {type(v).__name__}")
-        if len(v) > lim.max_map:
-            raise OversizeError(f"{name}: map of {len(v)} > limit {lim.max_map}")
-        kw: dict[str, Any] = {}
-        for s in specs:
-            if s.name in v:
-                x = v[s.name]
-                val = None if (x is None and s.optional) else s.decode(x, lim, f"{name}.{s.name}")
-                if s.check is not None and val is not None:
-                    s.check(val, f"{name}.{s.name}")
-                kw[s.name] = val
-            elif s.required:
-                raise FieldError(f"{name}: missing required field {s.name!r}")
-        # Unknown keys (a newer minor version's fields) are ignored on purpose.
-        return cls(**kw)
-
-    decode.field_names = names  # type: ignore[attr-defined]  # for docs and the fuzzer
-    return encode, decode
+def _post_init_failed(e: Exception, name: str) -> typing.NoReturn:
+    raise FieldError(f"{name}: {e}") from None
 
 
-def register_struct(cls: type) -> None:
-    _STRUCTS[cls] = build_codec(cls)
-
-
+# Field metadata ---------------------------------------------------------------------------------
 def rng(lo: float | None = None, hi: float | None = None) -> dict[str, Any]:
-    """Field metadata: value must lie in [lo, hi]."""
+    """Field metadata: the value must lie in [lo, hi] (either bound may be None)."""
 
     def check(v: Any, name: str) -> None:
         if (lo is not None and v < lo) or (hi is not None and v > hi):
-            raise FieldError(f"{name}: {v} outside [{lo}, {hi}]")
+            _out_of_range(v, name, lo, hi)
 
-    return {"check": check}
+    return {"range": (lo, hi), "check": check}
 
 
 def one_of(*allowed: str) -> dict[str, Any]:
+    """Field metadata: the (string) value must be one of ``allowed``."""
+
     def check(v: Any, name: str) -> None:
         if v not in allowed:
-            raise FieldError(f"{name}: {v!r} is not one of {', '.join(allowed)}")
+            _not_one_of(v, name, allowed)
 
-    return {"check": check}
+    return {"one_of": tuple(allowed), "check": check}
+
+
+# Introspection (docs, SPEC tables, the JSON form, the fuzzer) -------------------------------------
+@dataclasses.dataclass(frozen=True)
+class FieldInfo:
+    name: str
+    type: Any  # the resolved annotation
+    optional: bool  # ``T | None``: omitted on the wire when None
+    required: bool  # no default: must be present on the wire
+    default: Any  # the default value, a factory's product, or None
+    range: tuple[Any, Any] | None = None
+    choices: tuple[str, ...] | None = None
+    wire: bool = True  # False for fields not carried on the wire (leading underscore, init=False)
+
+
+def fields_of(cls: type) -> list[FieldInfo]:
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        optional = typing.get_origin(tp) in (typing.Union, types.UnionType) and type(None) in typing.get_args(tp)
+        if f.default is not dataclasses.MISSING:
+            has_default, default = True, f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            has_default, default = True, f.default_factory()
+        else:
+            has_default, default = False, None
+        md: Any = f.metadata or {}
+        out.append(FieldInfo(
+            f.name, tp, optional, not has_default and not optional, default, md.get("range"), md.get("one_of"),
+            wire=not f.name.startswith("_") and f.init,
+        ))
+    return out
+
+
+def _unwrap_optional(tp: Any) -> Any:
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) != 1:
+            raise TypeError(f"unsupported union {tp}: only T | None")
+        return args[0]
+    return tp
+
+
+# Code generation --------------------------------------------------------------------------------
+class _Gen:
+    """Collects the helper objects a generated function refers to, under unique global names.
+
+    ``blob=True`` generates the encoder the codec uses: large byte strings (image data) are handed out
+    through the ``blobs`` list and a placeholder so the codec can splice them into the output with one
+    copy (msgpack's packer would copy them twice). ``blob=False`` generates the plain body encoder.
+    """
+
+    def __init__(self, blob: bool = False) -> None:
+        self.blob = blob
+        self.ns: dict[str, Any] = {
+            "_bad_type": _bad_type, "_bad_int": _bad_int, "_nonfinite": _nonfinite, "_long": _long,
+            "_missing": _missing, "_out_of_range": _out_of_range, "_not_one_of": _not_one_of,
+            "_dec_float_slow": _dec_float_slow, "_enc_int_slow": _enc_int_slow, "_to_float": to_float,
+            "_enc_bool_slow": _enc_bool_slow, "_enc_bytes_slow": _enc_bytes_slow,
+            "_enc_str_slow": _enc_str_slow, "_enc_seq_slow": _enc_seq_slow, "_post_init_failed": _post_init_failed,
+            "_pose_dec": pose_from_wire, "_pose_enc": pose_to_wire, "_image_dec": image_from_wire,
+            "_image_enc": image_to_wire, "_image_enc_blob": image_to_wire_blob, "_array_dec": array_from_wire,
+            "_array_enc": array_to_wire, "_MISSING": _MISSING, "_INF": math.inf, "_NINF": -math.inf,
+            "_new": object.__new__, "_setattr": object.__setattr__, "_PLACEHOLDER": BLOB_PLACEHOLDER,
+            "_BLOB_MIN": BLOB_MIN, "_Pose": Pose, "_Image": Image, "_ImageBuilder": _types._ImageBuilder,
+            "_PoseBuilder": _types._PoseBuilder, "_SIDE": DEFAULT_LIMITS.max_image_side,
+            "_Q_LO": _types._Q_LO, "_Q_HI": _types._Q_HI, "_UNIT_LO": _types.UNIT_LO, "_UNIT_HI": _types.UNIT_HI, "_IMAGE_KEYS": _types._IMAGE_KEYS,
+            "_jpeg_size": _types.jpeg_size, "_bad_str": _bad_str, "_bad_bytes": _bad_bytes, "_bad_map": _bad_map,
+        }
+        self.n = 0
+
+    def const(self, obj: Any, hint: str = "c") -> str:
+        self.n += 1
+        name = f"_{hint}{self.n}"
+        self.ns[name] = obj
+        return name
+
+    def define(self, src: str, fname: str) -> Callable[..., Any]:
+        code = compile(src, f"<egoguide.protocol.schema {fname}>", "exec")
+        exec(code, self.ns)
+        fn = self.ns[fname]
+        fn.__source__ = src  # for debugging: print(cls._from_body.__source__)
+        return fn  # type: ignore[no-any-return]
+
+    # decode: lines that validate and convert the wire value in variable ``x`` (path expr ``p``,
+    # evaluated only on an error branch)
+    def dec(self, tp: Any, p: str, ind: str, x: str = "x") -> list[str]:
+        if tp is int:
+            # msgpack yields integers in [-2^63, 2^64): only the top end can leave int64.
+            return [f"{ind}if type({x}) is not int or {x} > 9223372036854775807:",
+                    f"{ind}    _bad_int({x}, {p})"]
+        if tp is float:
+            return [f"{ind}if type({x}) is not float or not (_NINF < {x} < _INF):",
+                    f"{ind}    {x} = _dec_float_slow({x}, {p})"]
+        if tp is bool:
+            return [f"{ind}if type({x}) is not bool:", f"{ind}    _bad_type({x}, {p}, 'a boolean')"]
+        if tp is str:
+            return [f"{ind}if type({x}) is not str or len({x}) > lim.max_string:",
+                    f"{ind}    _bad_str({x}, lim, {p})"]
+        if tp is bytes:
+            return [f"{ind}if type({x}) is not bytes or len({x}) > lim.max_array_bytes:",
+                    f"{ind}    _bad_bytes({x}, lim, {p})"]
+        if tp is Pose:
+            # The common case inline (seven floats, finite, unit to double precision); anything else,
+            # including renormalisation and every error, goes through pose_from_wire.
+            return [
+                f"{ind}if type({x}) is list and len({x}) == 7:",
+                f"{ind}    _a, _b, _c, _d, _e, _f, _g = {x}",
+                f"{ind}    if (type(_a) is float and type(_b) is float and type(_c) is float and type(_d) is float",
+                f"{ind}            and type(_e) is float and type(_f) is float and type(_g) is float",
+                f"{ind}            and _NINF < _a + _b + _c + _d + _e + _f + _g < _INF",
+                f"{ind}            and _UNIT_LO <= _d * _d + _e * _e + _f * _f + _g * _g <= _UNIT_HI):",
+                f"{ind}        {x} = _new(_PoseBuilder)",
+                f"{ind}        {x}.position = (_a, _b, _c)",
+                f"{ind}        {x}.orientation = (_d, _e, _f, _g)",
+                f"{ind}        {x}.__class__ = _Pose",
+                f"{ind}    else:",
+                f"{ind}        {x} = _pose_dec({x}, lim, {p})",
+                f"{ind}else:",
+                f"{ind}    {x} = _pose_dec({x}, lim, {p})",
+            ]
+        if tp is Image:
+            # Inline like Pose; image_from_wire explains any refusal.
+            return [
+                f"{ind}_a = None",
+                f"{ind}if type({x}) is dict:",
+                f"{ind}    try:",
+                f"{ind}        _a, _b, _c, _d = _IMAGE_KEYS({x})",
+                f"{ind}    except KeyError:",
+                f"{ind}        pass",
+                f"{ind}if (_a == 'jpeg' and type(_b) is int and type(_c) is int and type(_d) is bytes",
+                f"{ind}        and 0 < _b <= lim.max_image_side and 0 < _c <= lim.max_image_side",
+                f"{ind}        and len(_d) <= lim.max_image_bytes and _jpeg_size(_d) == (_b, _c)):",
+                f"{ind}    {x} = _new(_ImageBuilder)",
+                f"{ind}    {x}.data = _d",
+                f"{ind}    {x}.width = _b",
+                f"{ind}    {x}.height = _c",
+                f"{ind}    {x}.format = 'jpeg'",
+                f"{ind}    {x}.__class__ = _Image",
+                f"{ind}else:",
+                f"{ind}    {x} = _image_dec({x}, lim, {p})",
+            ]
+        if tp is np.ndarray:
+            return [f"{ind}{x} = _array_dec({x}, lim, {p})"]
+        origin = typing.get_origin(tp)
+        if origin is list:
+            (item,) = typing.get_args(tp)
+            fn = self.const(self.list_decoder(item), "declist")
+            return [f"{ind}{x} = {fn}({x}, lim, {p})"]
+        if origin is dict:
+            kt, vt = typing.get_args(tp)
+            if kt is not str:
+                raise TypeError("maps must have string keys")
+            fn = self.const(self.map_decoder(vt), "decmap")
+            return [f"{ind}{x} = {fn}({x}, lim, {p})"]
+        if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+            fn = self.const(_codecs(tp)[2], "decstruct")
+            return [f"{ind}{x} = {fn}({x}, lim, {p})"]
+        raise TypeError(f"unsupported field type {tp!r}")
+
+    def checks(self, info: FieldInfo, p: str, ind: str, check: Callable[..., Any] | None,
+               x: str = "x") -> list[str]:
+        out = []
+        if info.range is not None:
+            lo, hi = info.range
+            cond = " and ".join(c for c in (
+                f"{lo!r} <= {x}" if lo is not None else "", f"{x} <= {hi!r}" if hi is not None else "") if c)
+            out += [f"{ind}if not ({cond}):", f"{ind}    _out_of_range({x}, {p}, {lo!r}, {hi!r})"]
+        elif info.choices is not None:
+            allowed = self.const(frozenset(info.choices), "choices")
+            names = self.const(info.choices, "names")
+            out += [f"{ind}if {x} not in {allowed}:", f"{ind}    _not_one_of({x}, {p}, {names})"]
+        elif check is not None:
+            out += [f"{ind}{self.const(check, 'check')}({x}, {p})"]
+        return out
+
+    # encode: lines that validate and convert the attribute value in ``x``
+    def enc(self, tp: Any, p: str, ind: str) -> list[str]:
+        b = ", blobs" if self.blob else ""
+        if tp is int:
+            # Below -2^63 msgpack itself refuses (OverflowError, which the codec turns into FieldError).
+            return [f"{ind}if type(x) is not int or x > 9223372036854775807:",
+                    f"{ind}    x = _enc_int_slow(x, {p})"]
+        if tp is float:
+            return [f"{ind}if type(x) is not float or not (_NINF < x < _INF):",
+                    f"{ind}    x = _to_float(x, {p})"]
+        if tp is bool:
+            return [f"{ind}if type(x) is not bool:", f"{ind}    x = _enc_bool_slow(x, {p})"]
+        if tp is str:
+            return [f"{ind}if type(x) is not str:", f"{ind}    x = _enc_str_slow(x, {p})"]
+        if tp is bytes:
+            out = [f"{ind}if type(x) is not bytes:", f"{ind}    x = _enc_bytes_slow(x, {p})"]
+            if self.blob:
+                out += [f"{ind}if len(x) >= _BLOB_MIN:", f"{ind}    blobs.append(x)", f"{ind}    x = _PLACEHOLDER"]
+            return out
+        if tp is Pose:
+            # Inline fast path (a Pose of float tuples, finite, unit within the default tolerance); the
+            # rest, and every error, through pose_to_wire. The wire form is the 7-tuple.
+            return [
+                f"{ind}_v = None",
+                f"{ind}if type(x) is _Pose:",
+                f"{ind}    _a = x.position",
+                f"{ind}    _b = x.orientation",
+                f"{ind}    if type(_a) is tuple and type(_b) is tuple and len(_a) == 3 and len(_b) == 4:",
+                f"{ind}        _v = _a + _b",
+                f"{ind}        _a, _b, _c, _d, _e, _f, _g = _v",
+                f"{ind}        if not (type(_a) is float and type(_b) is float and type(_c) is float",
+                f"{ind}                and type(_d) is float and type(_e) is float and type(_f) is float",
+                f"{ind}                and type(_g) is float and _NINF < _a + _b + _c + _d + _e + _f + _g < _INF",
+                f"{ind}                and _Q_LO <= _d * _d + _e * _e + _f * _f + _g * _g <= _Q_HI):",
+                f"{ind}            _v = None",
+                f"{ind}x = _pose_enc(x, {p}) if _v is None else _v",
+            ]
+        if tp is Image:
+            blob = [f"{ind}        if len(_d) >= _BLOB_MIN:", f"{ind}            blobs.append(_d)",
+                    f"{ind}            _d = _PLACEHOLDER"] if self.blob else []
+            slow = f"_image_enc_blob(x, blobs, {p})" if self.blob else f"_image_enc(x, {p})"
+            return [
+                f"{ind}if type(x) is _Image:",
+                f"{ind}    _d = x.data",
+                f"{ind}    _b = x.width",
+                f"{ind}    _c = x.height",
+                f"{ind}    if (x.format == 'jpeg' and type(_d) is bytes and type(_b) is int and type(_c) is int",
+                f"{ind}            and 0 < _b <= _SIDE and 0 < _c <= _SIDE and _jpeg_size(_d) == (_b, _c)):",
+                *blob,
+                f"{ind}        x = {{'fmt': 'jpeg', 'w': _b, 'h': _c, 'data': _d}}",
+                f"{ind}    else:",
+                f"{ind}        x = {slow}",
+                f"{ind}else:",
+                f"{ind}    x = {slow}",
+            ]
+        if tp is np.ndarray:
+            return [f"{ind}x = _array_enc(x, {p})"]
+        origin = typing.get_origin(tp)
+        if origin is list:
+            (item,) = typing.get_args(tp)
+            fn = self.const(self.list_encoder(item), "enclist")
+            return [f"{ind}x = {fn}(x{b}, {p})"]
+        if origin is dict:
+            _, vt = typing.get_args(tp)
+            fn = self.const(self.map_encoder(vt), "encmap")
+            return [f"{ind}x = {fn}(x{b}, {p})"]
+        if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+            fn = self.const(_codecs(tp)[1 if self.blob else 0], "encstruct")
+            return [f"{ind}x = {fn}(x{b}, {p})"]
+        raise TypeError(f"unsupported field type {tp!r}")
+
+    def list_decoder(self, item: Any) -> Callable[..., Any]:
+        fname = f"_declist_body{self.n + 1}"
+        lines = [f"def {fname}(v, lim, name):",
+                 "    if type(v) is not list:", "        _bad_type(v, name, 'a list')",
+                 "    if len(v) > lim.max_list:", "        _long('list', len(v), lim.max_list, name)",
+                 "    out = []", "    ap = out.append", "    i = 0", "    for x in v:"]
+        lines += self.dec(item, 'f"{name}[{i}]"', "        ")
+        lines += ["        ap(x)", "        i += 1", "    return out"]
+        return self.define("\n".join(lines) + "\n", fname)
+
+    def map_decoder(self, vt: Any) -> Callable[..., Any]:
+        fname = f"_decmap_body{self.n + 1}"
+        lines = [f"def {fname}(v, lim, name):",
+                 "    if type(v) is not dict:", "        _bad_type(v, name, 'a map')",
+                 "    if len(v) > lim.max_map:", "        _long('map', len(v), lim.max_map, name)",
+                 "    out = {}", "    for k, x in v.items():",
+                 "        if type(k) is not str or len(k) > lim.max_string:",
+                 "            _bad_str(k, lim, name + ' key')"]
+        lines += self.dec(vt, 'f"{name}[{k!r}]"', "        ")
+        lines += ["        out[k] = x", "    return out"]
+        return self.define("\n".join(lines) + "\n", fname)
+
+    def list_encoder(self, item: Any) -> Callable[..., Any]:
+        fname = f"_enclist_body{self.n + 1}"
+        b = ", blobs" if self.blob else ""
+        lines = [f"def {fname}(v{b}, name):",
+                 "    if type(v) is not list and type(v) is not tuple:", "        v = _enc_seq_slow(v, name)",
+                 "    out = []", "    ap = out.append", "    i = 0", "    for x in v:"]
+        lines += self.enc(item, 'f"{name}[{i}]"', "        ")
+        lines += ["        ap(x)", "        i += 1", "    return out"]
+        return self.define("\n".join(lines) + "\n", fname)
+
+    def map_encoder(self, vt: Any) -> Callable[..., Any]:
+        fname = f"_encmap_body{self.n + 1}"
+        b = ", blobs" if self.blob else ""
+        lines = [f"def {fname}(v{b}, name):",
+                 "    if not isinstance(v, dict):", "        _bad_type(v, name, 'a map')",
+                 "    out = {}", "    for k, x in v.items():",
+                 "        if type(k) is not str:", "            k = _enc_str_slow(k, name + ' key')"]
+        lines += self.enc(vt, 'f"{name}[{k!r}]"', "        ")
+        lines += ["        out[k] = x", "    return out"]
+        return self.define("\n".join(lines) + "\n", fname)
+
+    def decoder(self, cls: type) -> BodyDecoder:
+        """The body decoder of ``cls``.
+
+        Fast path: our encoders send every field (None as nil), so one ``itemgetter`` call fetches all
+        values; a KeyError (a field absent: an older minor version, or a sender that omits nil/default
+        fields) falls back to a per-field lookup that fills in defaults and reports missing required
+        fields. Keys the class does not know (a newer minor version's fields) are never looked at.
+        """
+        infos = fields_of(cls)
+        dc_fields = {f.name: f for f in dataclasses.fields(cls)}
+        slotted = "__slots__" in cls.__dict__
+        c = self.const(cls, "cls")
+        label = getattr(cls, "TYPE", cls.__name__)
+        wire = [(k, info) for k, info in enumerate(infos) if info.wire]
+        wvars = ", ".join(f"f{k}" for k, _ in wire)
+
+        def default_src(f: Any) -> str:
+            if f.default_factory is not dataclasses.MISSING:
+                return f"{self.const(f.default_factory, 'factory')}()"
+            return self.const(f.default if f.default is not dataclasses.MISSING else None, "default")
+
+        # slow getter: absent fields -> default / None / "missing" error
+        sl = ["def _get_slow(v, name):", "    g = v.get"]
+        for k, info in wire:
+            key = repr(info.name)
+            if info.required:
+                sl += [f"    f{k} = g({key}, _MISSING)", f"    if f{k} is _MISSING:", f"        _missing(name, {key})"]
+            else:
+                sl += [f"    f{k} = g({key}, _MISSING)", f"    if f{k} is _MISSING:",
+                       f"        f{k} = {default_src(dc_fields[info.name])}"]
+        sl.append(f"    return ({wvars}{',' if len(wire) == 1 else ''})")
+        get_slow = self.const(self.define("\n".join(sl) + "\n", "_get_slow"), "getslow")
+
+        dl = [f"def _dec(v, lim, name={label!r}):",
+              "    if type(v) is not dict or len(v) > lim.max_map:", "        _bad_map(v, lim, name)"]
+        if len(wire) == 1:
+            (k0, i0), = wire
+            dl += ["    try:", f"        f{k0} = v[{i0.name!r}]", "    except KeyError:",
+                   f"        (f{k0},) = {get_slow}(v, name)"]
+        elif wire:
+            getter = self.const(operator.itemgetter(*(info.name for _, info in wire)), "getall")
+            dl += ["    try:", f"        {wvars} = {getter}(v)", "    except KeyError:",
+                   f"        {wvars} = {get_slow}(v, name)"]
+        for k, info in enumerate(infos):
+            f = dc_fields[info.name]
+            if not info.wire:
+                dl.append(f"    f{k} = {default_src(f)}")
+                continue
+            p = f"name + {'.' + info.name!r}"
+            tp = _unwrap_optional(info.type)
+            var = f"f{k}"
+            body = self.dec(tp, p, "        ", var) + self.checks(
+                info, p, "        ", dict(f.metadata).get("check"), var)
+            dl.append(f"    if {var} is not None:" if info.optional else "    if True:")
+            dl += body
+        dl.append(f"    o = _new({c})")
+        if slotted:
+            for k, info in enumerate(infos):
+                dl.append(f"    {self.const(getattr(cls, info.name).__set__, 'set')}(o, f{k})")
+        elif _shadow_ok(cls):
+            # Build a plain object with ordinary (fast) attribute stores, then give it its real class:
+            # about half the cost of assigning __dict__, a third of the frozen __init__.
+            dl[-1] = f"    o = _new({self.const(_shadow(cls), 'shadow')})"
+            for k, info in enumerate(infos):
+                dl.append(f"    o.{info.name} = f{k}")
+            dl.append(f"    o.__class__ = {c}")
+        else:
+            items = ", ".join(f"{info.name!r}: f{k}" for k, info in enumerate(infos))
+            dl.append(f"    _setattr(o, '__dict__', {{{items}}})")
+        if hasattr(cls, "__post_init__"):
+            dl += ["    try:", "        o.__post_init__()",
+                   "    except (ValueError, TypeError, AssertionError) as e:", "        _post_init_failed(e, name)"]
+        dl.append("    return o")
+        dec = self.define("\n".join(dl) + "\n", "_dec")
+        dec.field_names = frozenset(i.name for i in infos if i.wire)  # type: ignore[attr-defined]
+        return dec
+
+    def encoder(self, cls: type) -> BodyEncoder:
+        infos = fields_of(cls)
+        dc_fields = {f.name: f for f in dataclasses.fields(cls)}
+        label = getattr(cls, "TYPE", cls.__name__)
+        b = ", blobs" if self.blob else ""
+        el = [f"def _enc(o{b}, name={label!r}):", "    d = {}"]
+        for info in infos:
+            if not info.wire:
+                continue
+            f = dc_fields[info.name]
+            p = f"name + {'.' + info.name!r}"
+            tp = _unwrap_optional(info.type)
+            body = self.enc(tp, p, "        ") + self.checks(info, p, "        ", dict(f.metadata).get("check"))
+            body.append(f"        d[{info.name!r}] = x")
+            el.append(f"    x = o.{info.name}")
+            if info.optional:  # None travels as nil, so every field is always present (decoder fast path)
+                el += ["    if x is None:", f"        d[{info.name!r}] = None", "    else:"]
+            else:
+                el.append("    if True:")
+            el += body
+        el.append("    return d")
+        return self.define("\n".join(el) + "\n", "_enc")
+
+
+def _shadow(cls: type) -> type:
+    """A plain class with the same instance layout as ``cls`` (see _Gen.decoder)."""
+    return type(f"_{cls.__name__}Builder", (), {"__module__": __name__})
+
+
+def _shadow_ok(cls: type) -> bool:
+    """Whether an instance of ``_shadow(cls)`` can become a ``cls`` by ``__class__`` assignment."""
+    if "__slots__" in cls.__dict__ or any("__slots__" in b.__dict__ for b in cls.__mro__[1:-1]):
+        return False
+    try:
+        o: Any = object.__new__(_shadow(cls))
+        o.__class__ = cls
+    except TypeError:
+        return False
+    return True
+
+
+def _bad_str(x: Any, lim: Limits, name: str) -> typing.NoReturn:
+    if type(x) is not str:
+        _bad_type(x, name, "a string")
+    _long("string", len(x), lim.max_string, name)
+
+
+def _bad_bytes(x: Any, lim: Limits, name: str) -> typing.NoReturn:
+    if type(x) is not bytes:
+        _bad_type(x, name, "bytes")
+    _long("byte string", len(x), lim.max_array_bytes, name)
+
+
+def _bad_map(x: Any, lim: Limits, name: str) -> typing.NoReturn:
+    if type(x) is not dict:
+        _bad_type(x, name, "a map")
+    _long("map", len(x), lim.max_map, name)
+
+
+# Large byte strings leave the blob encoder as this placeholder (a bin8 of 16 random bytes, none of
+# them 0xc4, so the packed pattern c4 10 <16 bytes> cannot overlap itself); the codec splits the
+# packed envelope on it and splices the real bytes in. See codec._splice.
+BLOB_MIN = 2048
+BLOB_PLACEHOLDER = bytes(b if b != 0xC4 else 0x5A for b in os.urandom(16))
+
+
+def image_to_wire_blob(img: Any, blobs: list[bytes], name: str = "image") -> dict[str, Any]:
+    """``image_to_wire`` with the JPEG bytes handed out through ``blobs`` (codec fast path)."""
+    if type(img) is Image:
+        data, w, h = img.data, img.width, img.height
+        if (img.format == "jpeg" and type(data) is bytes and type(w) is int and type(h) is int
+                and 0 < w <= _SIDE and 0 < h <= _SIDE and _types.jpeg_size(data) == (w, h)):
+            if len(data) >= BLOB_MIN:
+                blobs.append(data)
+                data = BLOB_PLACEHOLDER
+            return {"fmt": "jpeg", "w": w, "h": h, "data": data}
+    d = image_to_wire(img, name)
+    if len(d["data"]) >= BLOB_MIN:
+        blobs.append(d["data"])
+        d["data"] = BLOB_PLACEHOLDER
+    return d
+
+
+_SIDE = DEFAULT_LIMITS.max_image_side
+
+
+def _codecs(cls: type) -> tuple[BodyEncoder, BodyEncoder, BodyDecoder]:
+    """(plain encoder, blob encoder, decoder) of a dataclass, generated on first use."""
+    got = _STRUCTS.get(cls)
+    if got is None:
+        # Register before generating, so a self-referencing dataclass would find its own entry.
+        plain, blob = _Gen(False), _Gen(True)
+        dec = _Gen().decoder(cls)
+        got = (plain.encoder(cls), blob.encoder(cls), dec)
+        _STRUCTS[cls] = got
+    return got
+
+
+def struct_codec(cls: type) -> tuple[BodyEncoder, BodyDecoder]:
+    """The (encode, decode) pair of a dataclass: ``encode(obj) -> dict``, ``decode(wire, limits, name)``."""
+    enc, _, dec = _codecs(cls)
+    return enc, dec
+
+
+def wire_encoder(cls: type) -> BodyEncoder:
+    """``encode(obj, blobs) -> dict`` with large byte strings moved into ``blobs`` (see BLOB_PLACEHOLDER)."""
+    return _codecs(cls)[1]
+
+
+def build_codec(cls: type) -> tuple[BodyEncoder, BodyDecoder]:
+    """``encode(obj) -> dict`` and ``decode(wire, limits, name) -> obj`` for a message dataclass."""
+    return struct_codec(cls)
+
+
+def register_struct(cls: type) -> None:
+    """Make a nested dataclass usable as a field type (done implicitly on first use too)."""
+    _codecs(cls)
