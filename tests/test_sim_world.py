@@ -296,3 +296,12 @@ def test_bad_step_arguments_are_refused():
         World("juggle")
     st = w.step(w.tool, 5.0, 0.05)  # a width beyond the gripper's range is clipped, not an error
     assert st.gripper_width <= MAX_WIDTH
+
+
+def test_a_given_layout_is_used_and_checked():
+    lay = {"cube": (0.40, 0.05, 0.1), "box": (0.52, -0.08, 0.0)}
+    w = World("pick_cube", seed=0)
+    w.reset(1, layout=lay)
+    assert np.allclose(w.body("cube").pose[:2, 3], [0.40, 0.05]) and w.layout == lay
+    with pytest.raises(ValueError, match="missing"):
+        w.reset(1, layout={"cube": (0.4, 0.0, 0.0)})

@@ -14,6 +14,8 @@
   episodes mid-task (``partial`` > 0): a partial demonstration.
 - ``Collector`` runs episodes and yields, per step, what the rig records: wrist pose, head pose, gripper
   width, wrist and head images, the recording flag, the partial flag and the task.
+- ``start_pose_spread(episodes)``: how widely the recorded start poses spread (the paper's start-pose
+  coverage).
 """
 
 from __future__ import annotations
@@ -459,8 +461,11 @@ class Episode:
 
 
 class Collector:
-    """Runs demonstrations in a world: ``episodes(n)`` or ``run_episode(i)``; ``stream(i)`` yields the
-    per-step records as they happen (the sim headset source uses it)."""
+    """Runs demonstrations in a world, as fast as it can (simulated time): ``episodes(n)``,
+    ``run_episode(i)``, or ``stream(i)`` to get the per-step records as they are produced. Episode i
+    is the same whatever ran before it (its seeds derive from ``seed`` and i; a guided collector's
+    choices also depend on what its score function has learnt). For the live rig, where
+    time is real and guidance arrives over the network, see live.py."""
 
     def __init__(self, task: str = "pick_cube", mode: str = "unguided", *, seed: int = 0,
                  partial: float = 0.0, score_fn: ScoreFn | None = None, rate_hz: float = 20.0,

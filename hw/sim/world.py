@@ -299,6 +299,11 @@ class World:
         ss = np.random.SeedSequence(self.seed)
         r_layout, r_head, r_occ, r_partial = (np.random.default_rng(s) for s in ss.spawn(4))
         self.rng = r_partial
+        if layout is not None:
+            missing = [o.name for o in self.task.objects if o.name not in layout]
+            bad = [k for k, v in layout.items() if len(v) != 3 or not all(math.isfinite(float(x)) for x in v)]
+            if missing or bad:
+                raise ValueError(f"layout for {self.task.name}: missing {missing}, malformed {bad}")
         self.layout = dict(layout) if layout is not None else sample_layout(self.task, r_layout)
         self.t = 0.0
         self.bodies: list[Body] = []
