@@ -37,6 +37,7 @@ half-added episode and never waits for a writer.
 from __future__ import annotations
 
 import abc
+import contextlib
 import json
 import logging
 import os
@@ -53,6 +54,25 @@ log = logging.getLogger(__name__)
 
 FORMAT = 1
 _CHUNK_ELEMS = 1 << 20  # similarities computed per chunk (b × rows): 4 MB temporaries at most
+
+
+# A single-query search over a small memory is a GEMV of a few MB: multi-threaded BLAS gains nothing
+# there, and when the cores are busy (encoders, ingest, other processes) its spinning worker threads turn
+# a 0.1 ms product into tens of milliseconds (measured: benchmarks/guidance.py). Such searches run on one
+# BLAS thread; large ones keep the pool, where it buys bandwidth.
+_SMALL_SEARCH_ELEMS = 8 << 20
+try:
+    from threadpoolctl import ThreadpoolController
+
+    _POOLS: Any = ThreadpoolController()
+except Exception:  # noqa: BLE001 - optional: without it searches simply use the default pool
+    _POOLS = None
+
+
+def _blas_threads_for(elems: int) -> Any:
+    if _POOLS is None or elems >= _SMALL_SEARCH_ELEMS:
+        return contextlib.nullcontext()
+    return _POOLS.limit(limits=1, user_api="blas")
 
 
 class MemoryFormatError(RuntimeError):
@@ -302,10 +322,11 @@ class KnnMemory:
             return self.approx.search(np.asarray(queries, np.float32).reshape(b, -1), self.k).mean(axis=1)
         best = np.full((b, self.k), -np.inf, np.float32)
         step = max(4096, _CHUNK_ELEMS // max(b, 1))
-        for s in range(0, n, step):
-            e = min(n, s + step)
-            part = topk_rows(self.rows.sims(q, s, e), self.k)
-            best = part if s == 0 else topk_rows(np.concatenate([best, part], axis=1), self.k)
+        with _blas_threads_for(b * n * self.rows.width):
+            for s in range(0, n, step):
+                e = min(n, s + step)
+                part = topk_rows(self.rows.sims(q, s, e), self.k)
+                best = part if s == 0 else topk_rows(np.concatenate([best, part], axis=1), self.k)
         return best.mean(axis=1, dtype=np.float64).astype(np.float32)
 
     def score(self, query: np.ndarray) -> MemoryScore:
