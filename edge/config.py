@@ -18,6 +18,7 @@ from egoguide.protocol.channels import (
 )
 
 from .merge import MergeConfig
+from .webconfig import WebSection
 
 
 class ConfigError(ValueError):
@@ -39,6 +40,9 @@ class CameraSection:
     device: str = "v4l2:///dev/video0?width=640&height=480&fps=20"  # "" = no wrist camera
     jpeg_quality: int = 80
     resize: str = ""  # "WxH" to resize before encoding, "" = as captured
+    # camera-to-pose delay from `egoguide calibrate latency`: subtracted from each frame's capture time
+    # before pairing; a missing file means no delay
+    latency_file: str = "/var/lib/egoguide/latency.json"
 
 
 @dataclass
@@ -76,6 +80,7 @@ class EdgeConfig:
     headset: HeadsetSection = field(default_factory=HeadsetSection)
     workstation: WorkstationSection = field(default_factory=WorkstationSection)
     merge: MergeConfig = field(default_factory=MergeConfig)
+    web: WebSection = field(default_factory=WebSection)
     source: str = ""  # the file it came from
 
     def resize(self) -> tuple[int, int] | None:
@@ -133,7 +138,7 @@ def _fill(cls: type, data: Any, where: str) -> Any:
 
 
 SECTIONS = {"edge": EdgeSection, "camera": CameraSection, "encoder": EncoderSection, "headset": HeadsetSection,
-            "workstation": WorkstationSection, "merge": MergeConfig}
+            "workstation": WorkstationSection, "merge": MergeConfig, "web": WebSection}
 
 
 def config_from_dict(d: dict[str, Any], source: str = "") -> EdgeConfig:

@@ -50,6 +50,20 @@ class _Locked:
             return int(self._t.send(msg, **kw))
 
 
+def _camera_delay(path: str) -> int:
+    """The latency file's camera delay in ns (0 without one); an unusable file is logged, not fatal."""
+    from ..hw.calibration.latency import camera_delay_ns
+
+    try:
+        ns = camera_delay_ns(path)
+    except ValueError as e:
+        log.error("camera latency file unusable, no delay applied: %s", e)
+        return 0
+    if ns:
+        log.info("camera timestamps corrected by %.2f ms (from %s)", -ns / 1e6, path)
+    return ns
+
+
 def _pct(xs: list[float], q: float) -> float | None:
     if not xs:
         return None
@@ -67,8 +81,10 @@ class EdgeService:
         self.errors = ErrorCounter("edge", logger=log)
         self.uplink: Any = None
         self.headset: HeadsetLink | None = None
+        self.web: Any = None  # the headset page's server (edge/webserver.py), when [web] enabled
         self.gripper: RotarySampler | None = None
         self.camera: CameraStream | None = None
+        self.camera_delay_ns = 0  # camera-to-pose delay (latency file), subtracted from capture times
         self.jpeg = JpegEncoder(cfg.camera.jpeg_quality, *(cfg.resize() or (None, None)))
         self.merger: Merger | None = None
         self.forwarded = {"Guidance": 0, "RecorderEvent": 0, "TaskList": 0}
@@ -99,7 +115,11 @@ class EdgeService:
                 address=cfg.headset.address, guidance_port=cfg.headset.guidance_port,
                 sync_fast_hz=cfg.headset.sync_fast_hz, sync_slow_hz=cfg.headset.sync_slow_hz,
                 clock_jump_ms=cfg.headset.clock_jump_ms, stale_s=cfg.headset.stale_s, sender=cfg.edge.sender)
-            self.headset = HeadsetLink(hcfg, self.key).start()
+            transport = None
+            if cfg.web.enabled:  # the WebXR page: its WebSocket joins the link's UDP socket
+                from .webserver import start_headset_web
+                self.web, transport = start_headset_web(cfg.web, self.key, hcfg)
+            self.headset = HeadsetLink(hcfg, self.key, transport=transport).start()
         except BaseException:
             self.close()
             raise
@@ -128,6 +148,7 @@ class EdgeService:
                                          else None, max_gap_ms=cfg.encoder.max_gap_ms,
                                          max_hold_ms=cfg.encoder.hold_ms).start()
         if cfg.camera.device:
+            self.camera_delay_ns = _camera_delay(cfg.camera.latency_file)
             self.camera = CameraStream(open_camera(cfg.camera.device)).start()
 
     def wait_ready(self, timeout_s: float, stop: threading.Event | None = None) -> bool:
@@ -148,6 +169,8 @@ class EdgeService:
         for part in (self.camera, self.gripper, self.headset):
             if part is not None:
                 part.stop()
+        if self.web is not None:
+            self.web.stop()
         if self.uplink is not None:
             self.uplink.close()
         if self.cfg.edge.metrics_file:
@@ -204,7 +227,7 @@ class EdgeService:
         self._last_emit_t = time.monotonic_ns()
         c0 = time.perf_counter()
         image = None
-        t = f.t_ns if f is not None else time.monotonic_ns()
+        t = f.t_ns - self.camera_delay_ns if f is not None else time.monotonic_ns()
         if f is not None:
             try:
                 image = self.jpeg.encode(f.image)
@@ -252,7 +275,7 @@ class EdgeService:
         return out
 
     def status_line(self) -> str:
-        parts = [f"{self.frames_sent} frames sent"]
+        parts = ([self.web.status()] if self.web is not None else []) + [f"{self.frames_sent} frames sent"]
         lat = _pct(list(self.metrics["latency_ms"])[-200:], 0.99)
         if lat is not None:
             parts.append(f"p99 capture-to-send {lat:.1f} ms")
