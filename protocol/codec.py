@@ -309,7 +309,7 @@ def decode_envelope(
     try:
         env = _unpackb(data, raw=False, strict_map_key=True, max_str_len=limits._str_bytes,  # type: ignore[attr-defined]
                        max_bin_len=n, max_array_len=al if al < n else n, max_map_len=ml if ml < n else n,
-                       max_ext_len=0, ext_hook=_no_ext)
+                       max_ext_len=n, ext_hook=_no_ext)
     except Exception as e:  # every failure of msgpack is bad input
         raise _unpack_error(e, n) from None
     if type(env) is not dict:

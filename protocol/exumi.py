@@ -1,56 +1,73 @@
 """The plain-text pose datagrams of the exUMI Quest app, so an existing exUMI rig works unchanged.
 
-    EE,Y,x,y,z,qx,qy,qz,qw      (Y: tracking valid / button pressed state as the app sends it)
+    EE,<Y|N>,<x>,<y>,<z>,<qx>,<qy>,<qz>,<qw>
 
-exUMI streams only the controller (end-effector) pose; the head pose is absent, so the resulting
-``HeadsetPacket`` carries an identity head pose with ``head_valid=False``. The receive time (on the
-receiver's clock) stands in for the sample time: the app sends none.
+as sent by exUMI's Unity app (``MainDataRecorder.SendHeadWristPose``: UTF-8 text, one datagram about
+every 10 ms, to UDP port 12346). ``Y``/``N`` is the app's recording toggle (the controller's X/Y
+button); the seven numbers are the wrist (controller) position in metres and its rotation quaternion
+in Unity's world frame, formatted by C#'s ``float.ToString()``. See SPEC.md §9.
+
+exUMI streams only the wrist pose, so the resulting ``HeadsetPacket`` carries an identity head pose with
+``head_valid=False``. The app sends no time stamp: the receive time (receiver's clock) stands in.
 """
 
 from __future__ import annotations
 
-import math
+import re
 
 from .errors import OversizeError, TextFormatError
 from .limits import DEFAULT_LIMITS, Limits
 from .messages import HeadsetPacket
-from .types import Pose
+from .types import Pose, pose_from_wire
 
 EXUMI_PORT = 12346
 MAX_TEXT = 256
+# A decimal number as C# prints a float ("0.1234567", "-1.5E-05"); no "NaN", "∞", hex or underscores.
+_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
 
 
-def is_exumi(data: bytes) -> bool:
-    return data[:3] == b"EE,"
+def is_exumi(data: bytes | bytearray | memoryview) -> bool:
+    """Whether a datagram looks like an exUMI pose line (starts with ``EE,``)."""
+    return bytes(data[:3]) == b"EE,"
 
 
-def parse_exumi(data: bytes, recv_t_ns: int, limits: Limits = DEFAULT_LIMITS,
-                recording: bool = False) -> HeadsetPacket:
+def parse_exumi(data: bytes | bytearray | memoryview, recv_t_ns: int, limits: Limits = DEFAULT_LIMITS,
+                recording: bool | None = None) -> HeadsetPacket:
+    """One exUMI datagram -> ``HeadsetPacket`` stamped ``recv_t_ns``. Raises ``ProtocolError`` subclasses:
+    ``OversizeError`` (longer than 256 bytes), ``TextFormatError`` (not the format above),
+    ``QuaternionError`` (rotation not unit within ``limits.quaternion_tolerance``).
+
+    ``recording``: None (the default) takes the recording state from the Y/N flag, as exUMI means it;
+    True/False overrides the flag for a variant app whose flag means something else.
+    """
     if len(data) > MAX_TEXT:
         raise OversizeError(f"exUMI datagram of {len(data)} bytes > {MAX_TEXT}")
     try:
-        text = data.decode("ascii").strip()
+        text = bytes(data).decode("ascii").strip()
     except UnicodeDecodeError:
         raise TextFormatError("exUMI datagram is not ASCII text") from None
     parts = text.split(",")
     if len(parts) != 9 or parts[0] != "EE":
-        raise TextFormatError(f"exUMI datagram must be EE,Y|N,x,y,z,qx,qy,qz,qw (got {len(parts)} fields)")
+        raise TextFormatError(
+            f"exUMI datagram must be EE,Y|N,x,y,z,qx,qy,qz,qw (got {len(parts)} comma-separated fields; "
+            "a comma decimal separator means the app runs under a non-English culture)")
     flag = parts[1]
     if flag not in ("Y", "N"):
-        raise TextFormatError(f"exUMI flag must be Y or N, got {flag!r}")
-    try:
-        vals = [float(p) for p in parts[2:]]
-    except ValueError:
-        raise TextFormatError("exUMI pose fields must be numbers") from None
-    if not all(math.isfinite(v) for v in vals):
-        raise TextFormatError("exUMI pose has NaN or infinite values")
-    wrist = Pose.from_list(vals, limits, "exumi.pose")
+        raise TextFormatError(f"exUMI flag must be Y or N, got {flag[:8]!r}")
+    nums = parts[2:]
+    for p in nums:
+        if _NUMBER.fullmatch(p) is None:
+            raise TextFormatError(f"exUMI pose field {p[:16]!r} is not a decimal number")
+    vals = [float(p) for p in nums]  # an overflowing exponent gives inf, which pose_from_wire refuses
+    wrist = pose_from_wire(vals, limits, "exumi.pose")
     return HeadsetPacket(
-        t_ns=recv_t_ns, head=Pose(), wrist=wrist, head_valid=False, wrist_valid=flag == "Y",
-        recording=recording,
+        t_ns=recv_t_ns, head=Pose(), wrist=wrist, head_valid=False, wrist_valid=True,
+        recording=(flag == "Y") if recording is None else recording,
     )
 
 
-def format_exumi(pose: Pose, valid: bool = True) -> bytes:
+def format_exumi(pose: Pose, recording: bool = False) -> bytes:
+    """The datagram exUMI's app would send for ``pose`` (for emulators and tests)."""
     p, q = pose.position, pose.orientation
-    return ("EE,%s,%.6f,%.6f,%.6f,%.6f,%.6f,%.6f,%.6f" % ("Y" if valid else "N", *p, *q)).encode()
+    return "EE,{},{:.7g},{:.7g},{:.7g},{:.7g},{:.7g},{:.7g},{:.7g}".format(
+        "Y" if recording else "N", *p, *q).encode()
