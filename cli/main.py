@@ -14,6 +14,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "version": ("egoguide.cli.basic", "print the package and protocol versions"),
     "protocol": ("egoguide.cli.basic", "decode and pretty-print a message; print the spec version"),
     "fuzz": ("egoguide.protocol.fuzz", "fuzz every decoder (coverage-guided with atheris where installed)"),
+    "train": ("egoguide.workstation.policy.cli", "train a policy: base (Wrist-Only), direct (Wrist+Ego) or gerp"),
     "robot-bridge": ("egoguide.workstation.deploy.bridge", "the robot bridge: safety limits, watchdog, auth"),
     "edge": ("egoguide.edge.cli", "the Raspberry Pi edge service: capture, merge and stream"),
     "emulate": ("egoguide.hw.emulate_cli", "emulated headset, encoder, or a whole rig on loopback"),

@@ -1,0 +1,156 @@
+"""Image and task encoders.
+
+``ConvEncoder`` (the default, trained from scratch): strided conv stages with GroupNorm, then a spatial
+soft-argmax over learned keypoint maps (robomimic / diffusion-policy's SpatialSoftmax), so the feature
+keeps *where* things are, which is what a reaching policy needs; then a linear layer.
+
+``PretrainedImageEncoder``: the frozen DINOv2 / CLIP encoders of the guidance package
+(``egoguide.workstation.guidance.encoders``), imported only when chosen.
+
+``TaskEncoder``: a learned embedding per task string, or frozen CLIP text features of the task strings
+(computed once, kept as a buffer so the checkpoint needs no text model at inference), then a projection.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def _groups(c: int) -> int:
+    for g in (8, 4, 2):
+        if c % g == 0:
+            return g
+    return 1
+
+
+class SpatialSoftmax(nn.Module):
+    """Keypoint maps -> expected (x, y) in [-1, 1] per keypoint, with a learned temperature, plus how
+    peaked each map is (log-sum-exp minus the mean logit): coordinates alone cannot say whether the thing
+    a keypoint tracks is in view at all, which is what GERP's gate needs to know."""
+
+    def __init__(self, channels: int, keypoints: int):
+        super().__init__()
+        self.proj = nn.Conv2d(channels, keypoints, 1)
+        self.log_temp = nn.Parameter(torch.zeros(()))
+        self._grid: dict[tuple, torch.Tensor] = {}
+
+    def _coords(self, h: int, w: int, like: torch.Tensor) -> torch.Tensor:
+        key = (h, w, like.device, like.dtype)
+        g = self._grid.get(key)
+        if g is None:
+            ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, device=like.device, dtype=like.dtype),
+                                    torch.linspace(-1, 1, w, device=like.device, dtype=like.dtype),
+                                    indexing="ij")
+            g = torch.stack([xs.reshape(-1), ys.reshape(-1)], -1)  # (HW, 2)
+            self._grid[key] = g
+        return g
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        k = self.proj(x)
+        b, n, h, w = k.shape
+        logits = k.reshape(b, n, h * w) * self.log_temp.exp()
+        att = torch.softmax(logits, dim=-1)
+        xy = (att @ self._coords(h, w, att)).reshape(b, n * 2)
+        peak = torch.logsumexp(logits, dim=-1) - logits.mean(dim=-1)
+        return torch.cat([xy, peak], dim=-1)
+
+
+class ConvEncoder(nn.Module):
+    def __init__(self, channels: Sequence[int] = (32, 64, 128), keypoints: int = 32, out_dim: int = 128):
+        super().__init__()
+        layers: list[nn.Module] = []
+        c_in = 3
+        for i, c in enumerate(channels):
+            k = 5 if i == 0 else 3
+            layers += [nn.Conv2d(c_in, c, k, stride=2, padding=k // 2), nn.GroupNorm(_groups(c), c), nn.SiLU()]
+            c_in = c
+        layers += [nn.Conv2d(c_in, c_in, 3, padding=1), nn.GroupNorm(_groups(c_in), c_in), nn.SiLU()]
+        self.net = nn.Sequential(*layers)
+        self.pool = SpatialSoftmax(c_in, keypoints)
+        self.out = nn.Linear(3 * keypoints, out_dim)
+        self.out_dim = out_dim
+
+    def forward(self, img_u8: torch.Tensor) -> torch.Tensor:
+        """uint8 (B,3,H,W) -> (B, out_dim)."""
+        x = img_u8.float().mul_(1 / 127.5).sub_(1.0)
+        return self.out(self.pool(self.net(x)))
+
+
+class PretrainedImageEncoder(nn.Module):
+    """A frozen DINOv2 / CLIP image encoder from the guidance package, plus a trainable projection."""
+
+    def __init__(self, kind: str, path: str | None, out_dim: int):
+        super().__init__()
+        try:
+            mod = importlib.import_module("egoguide.workstation.guidance.encoders")
+        except ImportError as e:
+            raise RuntimeError(
+                f"encoder={kind!r} uses the frozen encoders of egoguide.workstation.guidance.encoders, "
+                f"which cannot be imported here ({e}); use encoder='conv' or install the guidance "
+                f"package") from e
+        make = getattr(mod, "make_encoder", None) or getattr(mod, "load_encoder", None)
+        if make is None:
+            raise RuntimeError("egoguide.workstation.guidance.encoders has no make_encoder/load_encoder")
+        if not path:
+            raise ValueError(f"encoder={kind!r} needs --encoder-path (a local model folder or hub id)")
+        self.backbone = make(kind, path)  # frozen: features are computed under no_grad
+        dim = int(getattr(self.backbone, "dim", 0) or getattr(self.backbone, "feature_dim", 0))
+        if dim <= 0:
+            raise RuntimeError("the guidance encoder does not report its feature dimension (dim)")
+        self.proj = nn.Linear(dim, out_dim)
+        self.out_dim = out_dim
+
+    def forward(self, img_u8: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            imgs = img_u8.permute(0, 2, 3, 1).cpu().numpy()
+            feats = torch.as_tensor(self.backbone.encode(imgs), dtype=torch.float32, device=img_u8.device)
+        return self.proj(feats)
+
+
+def make_image_encoder(cfg) -> nn.Module:
+    if cfg.encoder == "conv":
+        return ConvEncoder(cfg.conv_channels, cfg.keypoints, cfg.feature_dim)
+    if cfg.encoder in ("dinov2", "clip"):
+        return PretrainedImageEncoder(cfg.encoder, cfg.encoder_path, cfg.feature_dim)
+    raise ValueError(f"unknown image encoder {cfg.encoder!r} (conv, dinov2, clip)")
+
+
+def clip_text_features(model_dir: str, texts: Sequence[str]) -> torch.Tensor:
+    """Projected CLIP text embeddings (L2-normalised) of ``texts`` from a local CLIP folder."""
+    from transformers import AutoTokenizer, CLIPTextModelWithProjection
+
+    tok = AutoTokenizer.from_pretrained(model_dir, local_files_only=True)
+    model = CLIPTextModelWithProjection.from_pretrained(model_dir, local_files_only=True).eval()
+    with torch.no_grad():
+        enc = tok(list(texts), padding=True, truncation=True, return_tensors="pt")
+        emb = model(**enc).text_embeds
+    return F.normalize(emb.float(), dim=-1)
+
+
+class TaskEncoder(nn.Module):
+    def __init__(self, tasks: Sequence[str], dim: int, kind: str = "embedding", model_dir: str | None = None,
+                 features: torch.Tensor | None = None):
+        super().__init__()
+        self.tasks = list(tasks)
+        self.kind = kind
+        if kind == "embedding":
+            self.embed = nn.Embedding(max(1, len(self.tasks)), dim)
+        elif kind == "clip":
+            if features is None:
+                if not model_dir:
+                    raise ValueError("task_encoder='clip' needs --task-model (a local CLIP folder)")
+                features = clip_text_features(model_dir, self.tasks)
+            self.register_buffer("features", features.float())
+            self.embed = nn.Linear(features.shape[1], dim)
+        else:
+            raise ValueError(f"unknown task encoder {kind!r} (embedding, clip)")
+
+    def forward(self, task_index: torch.Tensor) -> torch.Tensor:
+        if self.kind == "embedding":
+            return self.embed(task_index)
+        return self.embed(self.features[task_index])

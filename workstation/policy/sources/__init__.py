@@ -1,0 +1,83 @@
+"""Where training episodes come from: one small interface, several backends chosen by a spec string.
+
+``open_source(spec)`` accepts
+
+- ``synthetic:NAME?episodes=N&length=L&size=S&seed=X``: procedurally rendered episodes built for tests
+  and benchmarks (see ``synthetic.py``); nothing on disk;
+- a folder that holds a LeRobotDataset v3.0 (``meta/info.json``): our export, read with pyarrow + PyAV;
+- a folder that holds the native episode store (``egoguide.workstation.store``).
+
+Every backend hands out the same things: the episode list, per-episode low-dimensional arrays, and RGB
+frames on demand (decoded inside the DataLoader workers, so the main process never touches JPEG/video).
+Backends must be picklable and open files lazily, per process.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+VIEWS = ("wrist", "head")
+
+
+@dataclass(frozen=True)
+class EpisodeInfo:
+    id: str
+    task: str
+    length: int
+    fps: float = 20.0
+    partial: bool = False
+    meta: dict = field(default_factory=dict, compare=False, hash=False)
+
+
+@dataclass
+class EpisodeArrays:
+    """Per-frame low-dimensional streams of one episode (N frames)."""
+
+    t_ns: np.ndarray  # (N,) int64
+    wrist_pose: np.ndarray  # (N,7) xyz + qxyzw, collection frame
+    head_pose: np.ndarray  # (N,7)
+    gripper_width: np.ndarray  # (N,) metres
+    missing: np.ndarray  # (N,) int, egoguide.protocol.messages.Missing bits
+
+    def __post_init__(self) -> None:
+        n = len(self.t_ns)
+        for name in ("wrist_pose", "head_pose", "gripper_width", "missing"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"episode arrays disagree in length: {name} has {len(getattr(self, name))}, "
+                                 f"t_ns has {n}")
+
+
+@runtime_checkable
+class EpisodeSource(Protocol):
+    def episodes(self) -> list[EpisodeInfo]: ...
+
+    def arrays(self, episode_id: str) -> EpisodeArrays: ...
+
+    def image(self, episode_id: str, view: str, index: int) -> np.ndarray:
+        """RGB uint8 (H, W, 3) frame ``index`` of ``view`` ("wrist" or "head")."""
+        ...
+
+
+def open_source(spec: str | Path) -> EpisodeSource:
+    s = str(spec)
+    if s.startswith("synthetic:"):
+        from .synthetic import SyntheticSource
+
+        return SyntheticSource.from_spec(s)
+    root = Path(s)
+    if not root.exists():
+        raise FileNotFoundError(f"no dataset at {root} (a store folder, a LeRobot v3.0 export, "
+                                f"or synthetic:NAME?...)")
+    if (root / "meta" / "info.json").is_file():
+        from .lerobot import LeRobotSource
+
+        return LeRobotSource(root)
+    from .store import StoreSource, looks_like_store
+
+    if looks_like_store(root):
+        return StoreSource(root)
+    raise ValueError(f"{root} is neither a LeRobot v3.0 dataset (meta/info.json) nor an EgoGuide store")
