@@ -151,3 +151,7 @@ def cmd_gripper(args: argparse.Namespace, ask: Callable[[str], str] = input,
         f"the gripper opens, {1e6 * cal.max_width_m / cal.travel:.1f} µm per count; written to {path}")
     out(f"set [encoder] calibration = \"{path}\" in edge.toml (the edge loads it at start)")
     return 0
+
+
+# fisheye, handeye, ego-camera, latency: registered by egoguide.hw.calibration.cli (import order = help order)
+from .calibration import cli as _calibration_cli  # noqa: E402,F401
