@@ -150,6 +150,8 @@ class PolicyDataset(Dataset):
         self.task_index = {t: i for i, t in enumerate(tasks)}
         self.views, self.train = tuple(views), train
         self.aug = ImageAug.from_data_config(cfg, train)
+        if hasattr(source, "set_target_size"):  # lets a JPEG source decode at a reduced scale
+            source.set_target_size(int(np.ceil(cfg.image_size / max(cfg.crop_frac, 1e-3))))
         idx = [(e, int(t)) for e, ep in enumerate(self.episodes) for t in ep.frames(cfg)]
         self.index = np.asarray(idx, dtype=np.int64).reshape(-1, 2)
 

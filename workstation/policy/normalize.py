@@ -63,7 +63,7 @@ class FeatureStats:
             return np.maximum(self.std, min_std), self.mean
         if mode == "quantiles":
             half = np.maximum(self.q99 - self.q01, min_std) / 2.0
-            return half, self.q01 + half
+            return half, (self.q01 + self.q99) / 2.0
         raise ValueError(f"unknown normalisation mode {mode!r} (mean_std, quantiles)")
 
 

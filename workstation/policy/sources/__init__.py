@@ -68,16 +68,24 @@ def open_source(spec: str | Path) -> EpisodeSource:
         from .synthetic import SyntheticSource
 
         return SyntheticSource.from_spec(s)
-    root = Path(s)
+    path, _, query = s.partition("?")
+    root = Path(path).expanduser()
     if not root.exists():
         raise FileNotFoundError(f"no dataset at {root} (a store folder, a LeRobot v3.0 export, "
                                 f"or synthetic:NAME?...)")
     if (root / "meta" / "info.json").is_file():
         from .lerobot import LeRobotSource
 
-        return LeRobotSource(root)
+        return LeRobotSource(root, query)
     from .store import StoreSource, looks_like_store
 
     if looks_like_store(root):
-        return StoreSource(root)
+        from urllib.parse import parse_qsl
+
+        opts = dict(parse_qsl(query))
+        unknown = set(opts) - {"status", "task", "fps"}
+        if unknown:
+            raise ValueError(f"unknown store option(s) {sorted(unknown)} in {s!r} (status, task, fps)")
+        return StoreSource(root, status=opts.get("status", "accepted"), task=opts.get("task"),
+                           fps=float(opts["fps"]) if "fps" in opts else None)
     raise ValueError(f"{root} is neither a LeRobot v3.0 dataset (meta/info.json) nor an EgoGuide store")
