@@ -54,6 +54,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--budget", type=float, default=4.3, help="seconds of trying per episode (guided)")
     h.add_argument("--idle", type=float, default=1.0, help="pause between episodes, s")
     h.add_argument("--duration", type=float, default=0.0, help="seconds to run (0: until done or stopped)")
+    h.add_argument("--start-delay", type=float, default=0.0, help="stand still this long before the first episode")
+    h.add_argument("--max-episode-s", type=float, default=40.0, help="cut a demonstration after this long")
     h.add_argument("--quiet", action="store_true", help="do not print received guidance")
     h.set_defaults(func=cmd_headset)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
@@ -121,7 +123,7 @@ def cmd_headset(args: argparse.Namespace) -> int:
     _loopback_only(cfg.edge, "--edge")
     session = LiveSession(task, args.mode, seed=args.seed, partial=args.partial, episodes=args.episodes,
                           dwell_s=args.dwell, settle_s=min(0.6, 0.6 * args.dwell), budget_s=args.budget,
-                          idle_s=args.idle)
+                          idle_s=args.idle, start_delay_s=args.start_delay, max_episode_s=args.max_episode_s)
     try:
         rig = SimRig(session, publish=("127.0.0.1", args.state_port), rate_hz=args.world_hz)
     except OSError as e:

@@ -57,7 +57,7 @@ class LiveSession:
     def __init__(self, task: str = "pick_cube", mode: str = "unguided", *, seed: int = 0, partial: float = 0.0,
                  episodes: int = 0, dwell_s: float = 1.0, settle_s: float = 0.6, budget_s: float = 4.3,
                  idle_s: float = 1.0, pre_s: float = 0.3, post_s: float = 0.3, max_episode_s: float = 40.0,
-                 world: World | None = None) -> None:
+                 world: World | None = None, start_delay_s: float = 0.0) -> None:
         if mode not in ("unguided", "guided"):
             raise ValueError("mode must be 'unguided' or 'guided'")
         if not 0.0 < settle_s < dwell_s:
@@ -69,6 +69,7 @@ class LiveSession:
         self.episodes = episodes
         self.dwell_s, self.settle_s, self.budget_s = dwell_s, settle_s, budget_s
         self.idle_s, self.pre_s, self.post_s, self.max_episode_s = idle_s, pre_s, post_s, max_episode_s
+        self.start_delay_s = start_delay_s  # stand still this long before the first episode
         self.demo = ScriptedDemonstrator()
         self.starts = GuidedStarts(lambda w, c: (None, None, None))  # its adjust()/habitual() only
         self.habit = Habit.draw(self.world, np.random.default_rng([seed, 7]))
@@ -116,6 +117,8 @@ class LiveSession:
     def _run(self) -> Iterator[None]:
         i = 0
         w = self.world
+        if self.start_delay_s > 0:  # e.g. while the edge finds the world and syncs the headset clock
+            yield from self._hold(self.start_delay_s)
         while not self.episodes or i < self.episodes:
             self.episode = i
             seed = int(np.random.SeedSequence([self.seed, i]).generate_state(1)[0])
