@@ -1,5 +1,15 @@
 """The ``egoguide`` command. Subcommands live next to the code they drive and are imported lazily,
-so ``egoguide edge run`` on a Pi never imports torch and a missing extra gives a clear message."""
+so ``egoguide edge run`` on a Pi never imports torch and a missing extra gives a clear message.
+
+``COMMANDS`` maps a name to ``(module, help)`` or ``(module, help, extensions)``. ``module`` defines
+``register(subparsers)`` and adds the command's parser (with ``func`` set). ``extensions`` is a tuple of
+further modules that add subcommands to that command's group without the group's module importing
+them -- so a group in ``hw`` can gain a subcommand that needs ``edge`` and ``workstation`` (which ``hw``
+must not import), e.g. ``egoguide sim collect`` from ``egoguide.cli.collect``. Each extension defines
+``extend(group_subparsers)``, called with the subparsers action of the command's parser after its
+module registered it; an extension that cannot be imported (a missing extra) is left out and the group
+works without it.
+"""
 
 from __future__ import annotations
 
@@ -8,9 +18,10 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-# name -> (module that defines ``register(subparsers)``, one-line help). Each module adds its own
-# parser(s) and sets ``func`` on them. Order here is the order in ``--help``.
-COMMANDS: dict[str, tuple[str, str]] = {
+# name -> (module that defines ``register(subparsers)``, one-line help[, extension modules]). Each module
+# adds its own parser(s) and sets ``func`` on them (extensions: see the module docstring). Order here is
+# the order in ``--help``.
+COMMANDS: dict[str, tuple[str, str] | tuple[str, str, tuple[str, ...]]] = {
     "version": ("egoguide.cli.basic", "print the package and protocol versions"),
     "protocol": ("egoguide.cli.basic", "decode and pretty-print a message; print the spec version"),
     "fuzz": ("egoguide.protocol.fuzz", "fuzz every decoder (coverage-guided with atheris where installed)"),
@@ -23,7 +34,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "dataset": ("egoguide.workstation.cli", "dataset tools: list, stats, filter, export (LeRobot), verify"),
     "replay": ("egoguide.workstation.cli", "feed a session log through the real recording pipeline"),
     "guidance": ("egoguide.workstation.guidance.cli", "guidance encoders and memories: check, inspect, rebuild"),
-    "sim": ("egoguide.hw.sim.cli", "the simulated world: tasks, snapshots, a simulated person at the headset"),
+    "sim": ("egoguide.hw.sim.cli", "the simulated world: tasks, snapshots, a simulated person at the headset",
+            ("egoguide.cli.collect",)),
 }
 
 
@@ -48,6 +60,22 @@ class _LazyGroup:
         mod.register(self.sub)
         self.done.add(module)
 
+    def extend(self, name: str, modules: tuple[str, ...]) -> None:
+        """Let each of ``modules`` add subcommands to the group ``name`` (its ``extend(subparsers)``)."""
+        parser = self.sub.choices.get(name)
+        if parser is None or name in self.failed:
+            return
+        group = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
+        if group is None:
+            raise RuntimeError(f"egoguide {name} has no subcommands to extend")
+        for module in modules:
+            try:
+                mod = importlib.import_module(module)
+            except ImportError as e:  # a missing extra: the group works without this subcommand
+                self.failed[f"{name} ({module})"] = f"{e}"
+                continue
+            mod.extend(group)
+
 
 def _unavailable(name: str, e: ImportError) -> int:
     print(f"egoguide {name}: needs a package that is not installed ({e}).\n"
@@ -65,8 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     group = _LazyGroup(sub)
-    for name, (module, help_) in COMMANDS.items():
+    for name, (module, help_, *more) in COMMANDS.items():
         group.load(name, module, help_)
+        if more:
+            group.extend(name, more[0])
     return parser
 
 
