@@ -253,7 +253,7 @@ def bench_half_and_approx(n: int, d: int, reps: int) -> list[dict]:
     t = timeit(lambda: half.score(queries[0]), reps)
     out.append({"variant": "exact float16 storage (torch)", "ms": t["p50_ms"], "recall": float("nan"),
                 "mean_abs_err": float(np.mean(np.abs(hs - ex_s))), "mb": n * d * 2 / 1e6})
-    for kind, kw in (("ivf", {"nprobe": 16}), ("hnsw", {"hnsw_m": 16, "ef_search": 64, "ef_construction": 40})):
+    for kind, kw in (("ivf", {"nprobe": 16}), ("hnsw", {"hnsw_m": 16, "ef_search": 64, "ef_construction": 32})):
         if kind == "hnsw" and d > 384:
             continue  # building HNSW over 100k × 768 takes minutes on two cores
         ai = ApproxIndex(kind, d, min_items=1, **kw)
@@ -284,9 +284,9 @@ def bench_update(n: int, dims: list[int], episode_frames: int, memory_rate_frame
         top = approx_top(x, g, K)
         for b in (episode_frames // memory_rate_frames, episode_frames):
             new = allx[n:n + episode_frames:episode_frames // b][:b]
-            for dtype in ("float32", "float16"):
+            for dtype in ("float32", "float16") if b < episode_frames else ("float32",):
                 times, merged = [], []
-                for rep in range(3):
+                for rep in range(2):
                     mem = install(feature_memory(d, k=K, storage_dtype=dtype, capacity=n + 4096), x, g, top)
                     t0 = time.perf_counter()
                     st = mem.add(new, f"new{rep}")
@@ -298,7 +298,7 @@ def bench_update(n: int, dims: list[int], episode_frames: int, memory_rate_frame
                 print(f"  update D={d} n={n} +{b:>3} items {dtype}: {out[-1]['ms']:7.1f} ms per memory "
                       f"({out[-1]['merged_rows']} stored items' reference changed)", flush=True)
     pm_t = []
-    for rep in range(3):
+    for rep in range(2):
         pm = pose_memory(n)
         p, _ = synth_poses(episode_frames, 11)
         t0 = time.perf_counter()
@@ -425,7 +425,9 @@ def main() -> int:
           f"+ pose memory", flush=True)
     bw = read_bandwidth_gbs()
     print(f"  memory read bandwidth: {bw:.1f} GB/s", flush=True)
-    res: dict = {"threads": args.threads, "k": K, "read_bandwidth_gbs": bw}
+    res: dict = {"threads": args.threads, "k": K, "read_bandwidth_gbs": bw, "cpus": os.cpu_count(),
+                 "loadavg_start": os.getloadavg()[0]}
+    print(f"  load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs (other processes share them)")
     res["scoring"] = bench_scoring(sizes, [384, 768], bw, reps=60)
     big = sizes[-1]
     res["half_and_approx"] = bench_half_and_approx(big, 384, reps=20) + bench_half_and_approx(big, 768, reps=20)
@@ -437,6 +439,7 @@ def main() -> int:
         print(f"  round trip: not measured ({e})", flush=True)
         res["round_trip"] = {"error": str(e)}
     res["seconds"] = time.perf_counter() - t0
+    res["loadavg_end"] = os.getloadavg()[0]
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(res, indent=1))
 

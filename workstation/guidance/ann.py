@@ -55,11 +55,12 @@ class ApproxIndex:
         faiss = self.faiss
         x = np.ascontiguousarray(rows, dtype=np.float32)
         if self.kind == "ivf":
-            nlist = int(max(16, min(4 * math.sqrt(len(x)), len(x) // 39)))
+            nlist = int(max(16, min(2 * math.sqrt(len(x)), len(x) // 39)))
             quant = faiss.IndexFlatIP(self.dim)
             index = faiss.IndexIVFFlat(quant, self.dim, nlist, faiss.METRIC_INNER_PRODUCT)
             index.cp.niter = self.train_iters
-            sample = x if len(x) <= 64 * nlist else x[np.random.default_rng(0).choice(len(x), 64 * nlist, False)]
+            # k-means on a sample (32 points per list): training cost stays seconds at 100k+ items
+            sample = x if len(x) <= 32 * nlist else x[np.random.default_rng(0).choice(len(x), 32 * nlist, False)]
             index.train(sample)
             index.nprobe = self.nprobe
         else:
