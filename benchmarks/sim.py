@@ -12,7 +12,8 @@ benchmarks/results/sim.json (figures not run keep their previous entry):
   of this process, which a shared machine does not distort, and per wall-clock second), per camera
   (wrist fisheye, head pinhole, fixed ego pinhole) at 96×96 and 224×224, averaged over the states of a
   real demonstration of each task (the scene changes every frame, as in use).
-- ``episodes``: demonstrations generated per minute per task and mode: unguided without images,
+- ``episodes``: demonstrations generated per CPU-minute (and per wall-clock minute) per task and mode:
+  unguided without images,
   unguided with wrist + head images at 96×96, guided with images (4 candidate starts per episode,
   each rendered and scored by a constant scorer: the cost of the search without a novelty model).
 - ``coverage``: guided vs unguided datasets of the same size, measured by the guidance issue's
@@ -111,10 +112,10 @@ def bench_episodes(quick: bool = False) -> dict[str, Any]:
                                                    "starts": GuidedStarts(ConstantScorer())}, n_img)):
             mode = "guided" if "starts" in kw else "unguided"
             c = Collector(task, mode, seed=1, **kw)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             eps = list(c.episodes(n))
-            dt = time.perf_counter() - t0
-            row[label] = {"episodes_per_min": round(60 * n / dt, 1),
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
+            row[label] = {"episodes_per_min": round(60 * n / dc, 1), "episodes_per_min_wall": round(60 * n / dt, 1),
                           "success": float(np.mean([e.success for e in eps])),
                           "mean_duration_s": round(float(np.mean([e.duration_s for e in eps])), 2),
                           "frames_per_episode": round(float(np.mean([len(e.recorded) for e in eps])), 1)}
@@ -228,7 +229,7 @@ def print_tables(res: dict[str, Any]) -> None:
             print(f"{cam:<8} {a['mean_fps_cpu']:>7.0f} ({a['mean_fps_wall']:>5.0f}) "
                   f"{b['mean_fps_cpu']:>8.0f} ({b['mean_fps_wall']:>5.0f})")
     if "episodes" in res:
-        print("\nDemonstrations generated per minute (one core)")
+        print("\nDemonstrations generated per minute on one core (per CPU-minute)")
         print(f"{'task':<10} {'unguided, no images':>20} {'unguided, 96² images':>21} {'guided, 96² images':>19}"
               f" {'success':>8} {'s/episode':>10}")
         for task, row in res["episodes"].items():
