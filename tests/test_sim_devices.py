@@ -55,6 +55,13 @@ def test_camera_renders_the_world_state_it_is_given(rig):
         expect = rig.world.render("wrist", (96, 72))[..., ::-1]  # BGR, as every camera backend
         assert f.image.shape == (72, 96, 3) and np.array_equal(f.image, expect)
     cam.close()
+    half = open_camera(url(rig, "?camera=head&width=96&height=72&fps=100&scale=0.5"))
+    open_while(half, lambda: rig.step(0.05))
+    rig.step(0.05)
+    f = half.read(timeout=1.0)
+    full = rig.world.render("head", (96, 72))[..., ::-1].astype(int)
+    assert f.image.shape == (72, 96, 3) and np.abs(f.image.astype(int) - full).mean() < 25
+    half.close()
 
 
 def test_camera_through_the_capture_thread_and_a_calibration_file(rig, tmp_path):

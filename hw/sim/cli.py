@@ -10,7 +10,7 @@ Guidance that comes back), presses record and demonstrates; and the headset emul
 ``egoguide emulate headset``) streaming the head pose, controller pose, head image and recording state.
 The world's state is published on ``--state-port`` for the edge's ``sim://`` camera and encoder:
 
-    [camera]  device = "sim://127.0.0.1:7790?camera=wrist&width=640&height=480&fps=20"
+    [camera]  device = "sim://127.0.0.1:7790?camera=wrist&width=640&height=480&fps=20&scale=0.5"
     [encoder] device = "sim://127.0.0.1:7790"   (calibration: closed 3900, span 1000, open 0.088 m)
 """
 

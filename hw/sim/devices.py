@@ -8,7 +8,8 @@ simulated world -> devices -> edge -> transport -> workstation, and guidance com
   partial flags and task come from the rig, and whose received Guidance goes to the demonstrator.
 - ``SimCamera`` (``sim://HOST:PORT?camera=wrist&width=640&height=480&fps=20[&calibration=FILE]``,
   also ``wait=`` s for the world at open, ``stale=`` s before a read times out, ``gone=`` s before the
-  camera counts as unplugged):
+  camera counts as unplugged, ``scale=`` to render smaller and resize (0.5 for 640×480 at 20 Hz on a
+  busy machine: a full-size ray cast costs ~50 ms of one core)):
   a ``Camera`` that renders the latest world state through the fisheye wrist model (or the camera
   named, or the model of a calibration file), timestamped with the moment the world looked like that.
 - ``SimRotary`` (``sim://HOST:PORT?closed=3900&span=1000&open_width=0.088``): a streaming
@@ -180,7 +181,7 @@ class SimCamera(Camera):
 
     def __init__(self, addr: Addr = ("127.0.0.1", DEFAULT_PORT), camera: str = "wrist", width: int = 640,
                  height: int = 480, fps: float = 20.0, model: CameraModel | None = None, wait_s: float = 2.0,
-                 url: str = "", stale_s: float = STALE_S, gone_s: float = GONE_S) -> None:
+                 url: str = "", stale_s: float = STALE_S, gone_s: float = GONE_S, scale: float = 1.0) -> None:
         if camera not in World.CAMERAS:
             raise CameraError(f"sim camera must be one of {', '.join(World.CAMERAS)}, not {camera!r}",
                               code="config")
@@ -189,6 +190,9 @@ class SimCamera(Camera):
         self.model = model
         self.wait_s = wait_s
         self.stale_s, self.gone_s = stale_s, max(gone_s, stale_s)
+        # Render at scale × the size, then resize (a 640×480 ray cast costs ~50 ms of one core; at
+        # scale 0.5 a quarter of that). 1.0 renders every pixel through the camera model exactly.
+        self.scale = scale
         self.url = url or f"sim://{addr[0]}:{addr[1]}?camera={camera}"
         self.sub: SimStateSubscriber | None = None
         self._worlds: dict[tuple[str, str], World] = {}
@@ -248,7 +252,13 @@ class SimCamera(Camera):
             raise CameraError(f"bad world state: {e}", code="read") from None
         if st.mono_ns == self._last_ns:
             raise CameraError("the world has not moved since the last frame", code="timeout")
-        rgb = w.render(self.camera, (self.width, self.height))
+        if self.scale != 1.0:
+            import cv2
+
+            small = w.render(self.camera, (max(8, round(self.width * self.scale)), max(8, round(self.height * self.scale))))
+            rgb = cv2.resize(small, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
+        else:
+            rgb = w.render(self.camera, (self.width, self.height))
         self._last_ns = st.mono_ns
         self._n += 1
         return CameraFrame(st.mono_ns, np.ascontiguousarray(rgb[..., ::-1]), self._n, "driver")
@@ -270,7 +280,8 @@ def open_sim_camera(u: DeviceURL) -> SimCamera:
     return SimCamera(_addr(u), u.get_str("camera", "wrist") or "wrist", u.get_int("width", 640, 8, 4096) or 640,
                      u.get_int("height", 480, 8, 4096) or 480, u.get_float("fps", 20.0, 0.1, 1000.0) or 20.0,
                      model, u.get_float("wait", 2.0, 0.0, 60.0) or 0.0, u.text,
-                     u.get_float("stale", STALE_S, 0.01, 60.0) or STALE_S, u.get_float("gone", GONE_S, 0.01, 600.0) or GONE_S)
+                     u.get_float("stale", STALE_S, 0.01, 60.0) or STALE_S, u.get_float("gone", GONE_S, 0.01, 600.0) or GONE_S,
+                     u.get_float("scale", 1.0, 0.05, 1.0) or 1.0)
 
 
 class SimRotary(RotarySensor):
