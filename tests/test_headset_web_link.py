@@ -342,3 +342,90 @@ def test_poses_keep_their_values_through_the_socket(rig):
     p = rig.link.samples.latest()[1]
     assert p.wrist == wrist and p.buttons == 5 and p.trigger == 0.25 and p.partial
     c.close()
+
+
+def test_the_example_config_documents_every_web_key():
+    import dataclasses
+    from pathlib import Path
+
+    from egoguide.edge.config import load_config
+    from egoguide.edge.webconfig import WebSection
+
+    example = Path(__file__).resolve().parents[1] / "deploy" / "edge.example.toml"
+    cfg = load_config(example)
+    text = example.read_text().split("\n[web]\n", 1)[1]
+    for f in dataclasses.fields(WebSection):
+        assert f"\n{f.name} = " in "\n" + text, f"web.{f.name} is not documented in the example"
+    assert cfg.web == WebSection()  # ... with the defaults
+
+
+def test_edge_run_prints_the_page_address_and_code_and_shows_it_in_status(tmp_path):
+    """`egoguide edge run` as a process under a notify socket: the log line names the page's address
+    and the code, STATUS= carries them until a page connects, and that code pairs."""
+    import os
+    import re
+    import signal
+    import socket
+    import subprocess
+    import sys
+
+    from headset_web_support import free_ports
+
+    hs, ctrl, wsp = free_ports(3)
+    cfg = tmp_path / "edge.toml"
+    cfg.write_text(f"""
+[edge]
+ready_timeout_s = 2.0
+[camera]
+device = "synthetic://?width=160&height=120&fps=20"
+[encoder]
+device = ""
+[headset]
+bind = "127.0.0.1:{hs}"
+exumi_bind = ""
+[workstation]
+url = "udp://127.0.0.1:{wsp}?bind=127.0.0.1:{ctrl}"
+[web]
+enabled = true
+bind = "127.0.0.1:0"
+tls = "off"
+state_dir = "{tmp_path / 'web'}"
+""")
+    sock_path = str(tmp_path / "notify.sock")
+    ns = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    ns.bind(sock_path)
+    ns.settimeout(10)
+    env = dict(os.environ, NOTIFY_SOCKET=sock_path)
+    for k in ("WATCHDOG_USEC", "WATCHDOG_PID", "INVOCATION_ID", "JOURNAL_STREAM"):
+        env.pop(k, None)
+    p = subprocess.Popen([sys.executable, "-m", "egoguide.cli.main", "edge", "run", "--config", str(cfg)], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        msgs = []
+        end = time.monotonic() + 15
+        while time.monotonic() < end and not any(m.startswith("READY=1") for m in msgs):
+            msgs.append(ns.recv(4096).decode())
+        ready = next(m for m in msgs if m.startswith("READY=1"))
+        m = re.search(r"headset page (http://127\.0\.0\.1:(\d+)/) code (\d{6})", ready)
+        assert m, ready
+        url, port, code = m.group(1), int(m.group(2)), m.group(3)
+        c = PageClient(f"ws://127.0.0.1:{port}/ws")
+        c.pair(code)
+        c.start_reader()
+        stream(c, 20)
+        status = ""
+        end = time.monotonic() + 5
+        while time.monotonic() < end and "web quest-" not in status:
+            status = ns.recv(4096).decode()
+        assert "web quest-1" in status  # connected: the code is no longer shown
+        c.close()
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=15)
+        assert p.returncode == 0, err
+        assert f"headset page: {url} (pairing code {code}" in err
+        assert "headset page quest-1 connected" in err
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+        ns.close()

@@ -28,7 +28,8 @@ export class CameraSampler {
     this.lastMeta = null; // metadata of the newest decoded video frame (requestVideoFrameCallback)
     this.lastMetaAt = 0;
     this.lastSentFrame = -1;
-    this.lastCapture = -1e9;
+    this.credit = 1;
+    this.lastCredit = 0;
     this.latencyMs = 0; // camera -> page, measured from frame metadata where available
   }
 
@@ -117,12 +118,16 @@ export class CameraSampler {
     const v = this.video;
     if (!v || v.readyState < 2 || !v.videoWidth) return;
     const now = performance.now();
-    if (now - this.lastCapture < 0.9 * (1000 / this.rate)) return; // the configured rate
+    // The configured rate as a token bucket: frame callbacks come on the display's grid, so their
+    // spacing jitters by a display period; a bucket still takes `rate` frames a second from them.
+    this.credit = Math.min(1.5, this.credit + (now - this.lastCredit) * this.rate / 1000);
+    this.lastCredit = now;
+    if (this.credit < 1) return;
     if (this.busy) { this.stats.skippedBusy += 1; return; }
     if (this.congested()) { this.stats.skippedCongested += 1; return; }
     if (meta && meta.presentedFrames === this.lastSentFrame) { this.stats.skippedStale += 1; return; }
     this.busy = true;
-    this.lastCapture = now;
+    this.credit -= 1;
     try {
       // The capture time: the camera's own stamp where the browser gives one; else the compositor's,
       // else now less the latency last measured (an image is never younger than that).
