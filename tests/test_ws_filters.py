@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import pytest
 
@@ -100,6 +101,21 @@ def test_frames_lost_in_transit(tmp_path):
     row = store.finalize(w, {"reason": "stopped"})
     d = evaluate(store.load_episode(row.id))
     assert "frames_lost" in d.codes
+
+
+def test_frames_out_of_counter_order_are_not_lost(tmp_path):
+    """Stored in capture order, a frame the edge sent before an earlier-captured one is reordered,
+    not lost."""
+    store = Store(tmp_path, StoreConfig(reserve_mb=0, min_free_mb=1))
+    w = store.open_episode({"id": "x", "rig": "r", "task": "t", "session": "s"})
+    frames = list(Scene().frames(60))
+    for k in range(0, 60, 10):  # counter values k+1 and k+2 swap their capture times
+        a, b = frames[k + 1], frames[k + 2]
+        frames[k + 1], frames[k + 2] = replace(a, index=b.index), replace(b, index=a.index)
+    for f in frames:
+        w.append(f, 0)
+    d = evaluate(store.load_episode(store.finalize(w, {"reason": "stopped"}).id))
+    assert "frames_lost" not in d.codes and d.summary["frames_lost"] == 0
 
 
 def test_unknown_settings_are_refused():

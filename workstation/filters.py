@@ -325,13 +325,15 @@ def evaluate(ep: Episode, cfg: FilterConfig | None = None, metrics: ImageMetrics
     if n == 0:
         return Decision(False, reasons, summary, cfg.as_dict())
 
-    # frames lost in transit: gaps in the edge's frame counter
+    # frames lost in transit: values of the edge's frame counter that never arrived. Frames are stored in
+    # capture order and the counter runs in emission order; the two can disagree by a frame (one sent
+    # without its late camera image), so count absent values, not steps that are not +1.
     idx = ep.index.astype(np.int64)
-    steps = np.diff(idx)
-    lost = int(np.clip(steps - 1, 0, None).sum()) if n > 1 else 0
+    have = np.unique(idx)
+    lost = int(have[-1] - have[0] + 1 - len(have)) if n > 1 else 0
     summary["frames_lost"] = lost
     if lost / (n + lost) > cfg.max_missing_fraction:
-        frames, count = _listed(np.concatenate([[False], steps > 1]))
+        frames, count = _listed(~np.isin(idx - 1, have) & (idx > have[0]))  # the first frame after each gap
         reasons.append(Reason("frames_lost", f"{lost} of {n + lost} frames lost in transit "
                                              f"(limit {cfg.max_missing_fraction:.1%})", frames, count))
 
