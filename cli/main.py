@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str] | tuple[str, str, tuple[str, ...]]] = {
     "fuzz": ("egoguide.protocol.fuzz", "fuzz every decoder (coverage-guided with atheris where installed)"),
     "train": ("egoguide.workstation.policy.cli", "train a policy: base (Wrist-Only), direct (Wrist+Ego) or gerp"),
     "robot-bridge": ("egoguide.workstation.deploy.bridge", "the robot bridge: safety limits, watchdog, auth"),
+    "deploy": ("egoguide.workstation.deploy.runner", "the 10 Hz policy runner: policy -> timed targets -> bridge"),
+    "eval": ("egoguide.workstation.deploy.eval", "evaluate policies in simulation: success rate / task progress"),
     "edge": ("egoguide.edge.cli", "the Raspberry Pi edge service: capture, merge and stream"),
     "emulate": ("egoguide.hw.emulate_cli", "emulated headset, encoder, or a whole rig on loopback"),
     "calibrate": ("egoguide.hw.calibrate_cli", "calibration tools (gripper encoder, ...)"),

@@ -80,8 +80,13 @@ class BridgeConfig:
     allowed_senders: tuple[str, ...] = ()  # if set, only these sender ids may command
     state_dir: str = ""  # write bridge-status.json here (systemd StateDirectory)
     status_interval_s: float = 1.0
+    # sim robot only: publish the simulated world on this loopback host:port (hw/sim/link.py) at
+    # state_hz, so the runner's sim:// cameras in other processes render what the arm is doing
+    sim_link: str = ""
 
     def validate(self) -> None:
+        if self.sim_link and not re.fullmatch(r"[\w.\-]*:\d{1,5}", self.sim_link):
+            raise BridgeConfigError("sim_link must be HOST:PORT (loopback), e.g. 127.0.0.1:7790")
         if not (0.0 < self.hold_after_s <= self.stop_after_s <= 5.0):
             raise BridgeConfigError("need 0 < hold_after_s <= stop_after_s <= 5 s")
         if self.control_hz and not (1.0 <= self.control_hz <= 1000.0):
@@ -200,6 +205,7 @@ class RobotBridge:
         self.state: ArmState | None = None
         self.on_setpoint: Callable[[int, Setpoint], None] | None = None  # benchmark/diagnostic hook
         self.started_ns = clock_ns()
+        self._sim_pub: Any = None
 
     # --- lifecycle ------------------------------------------------------------------------------
     def start(self) -> None:
@@ -209,8 +215,16 @@ class RobotBridge:
         self.setpoint = setpoint_of(self.state)
         self.mode = "idle"
         self._last_cycle_ns = self.clock_ns()
+        if self.config.sim_link and self._sim_pub is None and getattr(self.robot, "world", None) is not None:
+            from egoguide.hw.sim.link import SimStatePublisher
+
+            host, _, port = self.config.sim_link.rpartition(":")
+            self._sim_pub = SimStatePublisher((host or "127.0.0.1", int(port)))
 
     def close(self) -> None:
+        if self._sim_pub is not None:
+            self._sim_pub.close()
+            self._sim_pub = None
         try:
             if self.robot.is_connected and self.mode not in MODES_STOPPED:
                 self.robot.stop()
@@ -446,6 +460,8 @@ class RobotBridge:
         if now - self._last_state_ns >= 1e9 / self.config.state_hz:
             self._last_state_ns = now
             self.publish_state()
+            if self._sim_pub is not None:  # the world as of this state (get_state advanced it to now)
+                self._sim_pub.publish(self.robot.world.render_state(), now)  # type: ignore[attr-defined]
         if now - self._last_heartbeat_ns >= 1e9:
             self._last_heartbeat_ns = now
             self._send(Heartbeat("robot-bridge", (now - self.started_ns) / 1e9, self.status_line()))
@@ -617,6 +633,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         q.add_argument("--lcm", dest="lcm_url", help="LCM URL (default from the config, else udpm TTL 0)")
         q.add_argument("--key-file", dest="key_file", help="HMAC key file (required for a real robot)")
         q.add_argument("--state-dir", dest="state_dir", help="write bridge-status.json here")
+        q.add_argument("--sim-link", dest="sim_link", help="sim: publish the world on HOST:PORT for sim:// cameras")
         q.set_defaults(func=cmd_run if name == "run" else cmd_check)
     q = s2.add_parser("keygen", help="write a new random key file (mode 600) for the bridge and the runner")
     q.add_argument("path", help="where to write it, e.g. /etc/egoguide/robot.key")
@@ -626,7 +643,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, Any]:
-    return {"lcm_url": args.lcm_url, "key_file": args.key_file,
+    return {"lcm_url": args.lcm_url, "key_file": args.key_file, "sim_link": args.sim_link,
             "state_dir": args.state_dir or os.environ.get("STATE_DIRECTORY", "").split(":")[0] or None}
 
 
