@@ -206,7 +206,7 @@ def _no_ext(code: int, data: bytes) -> Any:
     raise FieldError(f"msgpack extension type {code} is not used by this protocol")
 
 
-def _unpack_error(e: Exception, n: int) -> ProtocolError:
+def _unpack_error(e: Exception, n: int, limits: Limits) -> ProtocolError:
     """Map whatever msgpack raised to the ProtocolError subclass for its cause."""
     if isinstance(e, ProtocolError):
         return e
@@ -216,7 +216,19 @@ def _unpack_error(e: Exception, n: int) -> ProtocolError:
     if isinstance(e, ValueError):
         if "incomplete" in text or "insufficient" in text:
             return TruncatedError(f"truncated message ({n} bytes)")
-        if "exceeds max" in text:
+        if "exceeds max_" in text:
+            # "<declared> exceeds max_<kind>_len(<cap>)". Bins, extensions and (within the configured
+            # caps) arrays and maps are capped at the message length: declaring more than the message
+            # holds means it was cut short. Beyond the configured caps it is an oversize value.
+            declared, _, rest = text.partition(" exceeds max_")
+            kind = rest.split("_", 1)[0]
+            cap = {"array": limits.max_list, "map": limits.max_map, "str": 0}.get(kind)
+            try:
+                big = int(declared)
+            except ValueError:
+                big = 0
+            if cap is None or (kind != "str" and big <= cap):
+                return TruncatedError(f"truncated message: a {kind} declares {big} but the message has {n} bytes")
             return OversizeError(f"a value exceeds its limit: {text[:200]}")
     # msgpack documents that unpack may raise other types too (FormatError, StackError, TypeError,
     # UnicodeDecodeError, ...): all of them mean bad input.
@@ -311,7 +323,7 @@ def decode_envelope(
                        max_bin_len=n, max_array_len=al if al < n else n, max_map_len=ml if ml < n else n,
                        max_ext_len=n, ext_hook=_no_ext)
     except Exception as e:  # every failure of msgpack is bad input
-        raise _unpack_error(e, n) from None
+        raise _unpack_error(e, n, limits) from None
     if type(env) is not dict:
         raise ProtocolError(f"envelope is not a map (got {type(env).__name__})")
     # Fast path: one combined test of a well-formed envelope; _envelope_error explains a refusal.

@@ -30,9 +30,9 @@ _NINF = -math.inf
 _new = object.__new__
 _sqrt = math.sqrt
 # Squared-norm bounds for the default quaternion tolerance (fast path; other Limits take the slow one).
-# Squared norms this close to 1 count as unit already (a few ulps: what renormalising leaves behind).
-UNIT_LO = 1.0 - 4 * 2.220446049250313e-16
-UNIT_HI = 1.0 + 4 * 2.220446049250313e-16
+# Squared norms this close to 1 count as unit already (32 ulps: more than renormalising leaves behind).
+UNIT_LO = 1.0 - 32 * 2.220446049250313e-16
+UNIT_HI = 1.0 + 32 * 2.220446049250313e-16
 _Q_TOL = DEFAULT_LIMITS.quaternion_tolerance
 _Q_LO = (1.0 - _Q_TOL) ** 2
 _Q_HI = (1.0 + _Q_TOL) ** 2
@@ -148,7 +148,7 @@ def pose_from_wire(v: Any, limits: Limits, name: str = "pose") -> Pose:
     """``[x, y, z, qx, qy, qz, qw]`` -> Pose. Refuses non-numbers, NaN/inf and non-unit quaternions.
 
     A quaternion within ``limits.quaternion_tolerance`` of unit norm is renormalised, so downstream maths
-    always sees a unit quaternion; one already unit to double precision (squared norm within 4 ulps of 1)
+    always sees a unit quaternion; one already unit to double precision (squared norm within 32 ulps of 1)
     is kept bit for bit, so decoding what we encoded gives back the same numbers.
     """
     if type(v) is list and len(v) == 7:

@@ -215,6 +215,7 @@ def bad_vectors() -> list[tuple[str, bytes, str, str, bytes | None]]:
     # msgpack's packer refuses to nest this deep itself, so write it by hand: a body {"role": [[[...1]]]}
     deep_env = _pack(_env("Heartbeat", {"role": "x"}))
     deep_env = deep_env[:-2] + b"\x91" * 2000 + b"\x01"
+    int_key: dict[Any, Any] = {1: "x"}
     dup = _pack(_env("Heartbeat", {"role": "x"}))
     # the same key twice: a map header one larger, then "seq" again at the end
     dup = bytes([dup[0] + 1]) + dup[1:] + _pack("seq") + _pack(99)
@@ -270,7 +271,7 @@ def bad_vectors() -> list[tuple[str, bytes, str, str, bytes | None]]:
          "2000 nested arrays (msgpack's stack limit)", None),
         ("bad_ext_type", _pack(_env("Heartbeat", {"role": msgpack.ExtType(5, b"abc")})), "field",
          "a msgpack extension type", None),
-        ("bad_int_key", _pack(_env("Heartbeat", {1: "x"})), "invalid", "a map key that is not a string", None),
+        ("bad_int_key", _pack(_env("Heartbeat", int_key)), "invalid", "a map key that is not a string", None),
         ("bad_invalid_utf8", _pack(_env("Heartbeat", {"role": "x"})).replace(b"\xa1x", b"\xa1\xff"), "invalid",
          "a string that is not UTF-8", None),
         ("bad_tag", bytes(tampered), "auth", "headset_packet_auth with one bit flipped", TEST_KEY),
