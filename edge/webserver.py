@@ -47,6 +47,7 @@ CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; c
                  ".json": "application/json", ".ico": "image/x-icon", ".webmanifest": "application/manifest+json"}
 HELLO_TIMEOUT_S = 10.0
 MAX_HELLO = 2048
+MAX_CONNECTIONS = 32  # sockets open at once, paired or not: a flood of connections cannot pile up
 MAX_STATIC_BYTES = 4 * 1024 * 1024
 SECURITY_HEADERS = [
     # Everything the page needs comes from this origin; the socket too.
@@ -109,6 +110,7 @@ class HeadsetWebServer:
         self._stopping: asyncio.Future[None] | None = None
         self._started = threading.Event()
         self._error: BaseException | None = None
+        self._active = 0  # WebSocket connections open now (event loop thread only)
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def _tls(self) -> None:
@@ -164,7 +166,8 @@ class HeadsetWebServer:
         try:
             server = await serve(
                 self._handler, self.host, self.port, ssl=self.ssl, process_request=self._http,
-                max_size=self.limits.max_message_bytes, max_queue=4, compression=None,
+                # Until a page is paired it may send only its hello; the full limit comes with the welcome.
+                max_size=MAX_HELLO, max_queue=4, compression=None,
                 ping_interval=self.cfg.ping_interval_s, ping_timeout=self.cfg.ping_interval_s * 2,
                 close_timeout=2.0, open_timeout=HELLO_TIMEOUT_S, server_header="EgoGuide-edge",
                 logger=_ws_log)
@@ -222,6 +225,9 @@ class HeadsetWebServer:
 
         path = request.path.split("?", 1)[0]
         if path == "/ws":
+            if self._active >= MAX_CONNECTIONS:
+                self.stats.ws_refused += 1
+                return Response(503, "Service Unavailable", Headers([("Content-Length", "0"), ("Connection", "close")]))
             return None  # go on with the WebSocket handshake
         self.stats.http_requests += 1
         if path == "/healthz":
@@ -257,6 +263,13 @@ class HeadsetWebServer:
         return origin.split("://", 1)[-1] == host
 
     async def _handler(self, conn: Any) -> None:
+        self._active += 1
+        try:
+            await self._session(conn)
+        finally:
+            self._active -= 1
+
+    async def _session(self, conn: Any) -> None:
         from websockets.exceptions import ConnectionClosed
 
         if not self._origin_ok(conn):
@@ -296,6 +309,7 @@ class HeadsetWebServer:
             asyncio.ensure_future(old.close(REPLACED, "replaced by a newer connection of the same page"))
         writer = asyncio.ensure_future(self._writer(conn, out))
         lim = self.limits
+        _set_max_size(conn, lim.max_message_bytes)  # paired: the protocol's own limit from now on
         try:
             await conn.send(json.dumps({
                 "op": "welcome", "token": token, "sender": session.sender, "session": session.sid,
@@ -336,6 +350,15 @@ class HeadsetWebServer:
                 await conn.send(data)
         except ConnectionClosed:
             pass
+
+
+def _set_max_size(conn: Any, n: int) -> None:
+    """Change a connection's incoming message limit (read by websockets for every frame it parses)."""
+    p = conn.protocol
+    if hasattr(p, "max_message_size"):  # websockets >= 14
+        p.max_message_size = n
+    else:
+        p.max_size = n
 
 
 def pairing_for(cfg: WebSection, key: bytes | None) -> Pairing:

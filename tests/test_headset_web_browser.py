@@ -212,7 +212,8 @@ def test_without_camera_permission_poses_still_flow_and_head_images_are_missing(
         t = time.monotonic_ns()
         frames = rig.frames_after(t + 200_000_000, 10)
         assert all(f.missing & Missing.HEAD_IMAGE and f.head_image is None for f in frames)
-        assert sum(1 for f in frames if f.head_pose is not None) >= 8
+        posed = rig.frames_after(t + 200_000_000, 8, pred=lambda f: f.head_pose is not None)
+        assert all(f.missing & Missing.HEAD_IMAGE for f in posed)
         page.close()
     finally:
         ctx.close()

@@ -121,6 +121,26 @@ def test_unpaired_sockets_get_nothing_in(rig):
     assert rig.link.stats.packets == n0
 
 
+def test_before_pairing_only_a_small_hello_is_read(rig):
+    c = PageClient(ws_url(rig))
+    with pytest.raises(Closed) as e:
+        c.hello(op="pair", code="1" * 5000)  # an unpaired socket cannot make the edge hold megabytes
+    assert e.value.code == 1009
+
+
+def test_a_second_connection_of_the_same_page_replaces_the_first(rig):
+    a = paired(rig)
+    b = PageClient(ws_url(rig))
+    b.resume(a.welcome["token"])
+    b.start_reader()
+    assert wait_until(lambda: a.closed is not None)
+    assert a.closed.code == 4409 and "replaced" in a.closed.reason
+    n0 = rig.link.stats.packets
+    stream(b, 5)
+    assert wait_until(lambda: rig.link.stats.packets >= n0 + 5) and b.closed is None
+    b.close()
+
+
 def test_wrong_codes_are_rate_limited_per_address(tmp_path):
     r = WebRig(tmp_path, web={"max_failures": 3, "lockout_s": 30.0})
     try:

@@ -179,6 +179,7 @@ async function enterAR() {
     document.getElementById("enter-ar").textContent = "Enter AR";
   });
   view.model = model;
+  view.beforeFrame = () => { if (camera) camera.tick(); };
   try {
     await view.start();
   } catch (e) {

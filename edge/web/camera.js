@@ -99,10 +99,15 @@ export class CameraSampler {
       : Object.assign(document.createElement("canvas"), { width: this.width, height: this.height });
     this.ctx = this.canvas.getContext("2d", { alpha: false });
     this.setState("on");
-    const period = 1000 / this.rate;
-    this.timer = setInterval(() => {
-      if (performance.now() - (this.lastMetaAt || 0) > 2 * period) this.sample(null);
-    }, period / 2);
+    this.timer = setInterval(() => this.tick(), 500 / this.rate);
+    const [track] = this.stream.getVideoTracks();
+    if (track) track.addEventListener("ended", () => { this.stop(); this.setState("off", "the camera stopped"); });
+  }
+
+  /** Sample without a frame callback, if none came lately. Called by the timer and by the XR frame loop
+   *  (timers of a page hidden behind an immersive session may be throttled; XR frames are not). */
+  tick() {
+    if (performance.now() - (this.lastMetaAt || 0) > 2000 / this.rate) this.sample(null);
   }
 
   stop() {

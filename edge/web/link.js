@@ -182,7 +182,9 @@ export class EdgeLink {
       this.setState("unpaired", why);
       return;
     }
-    if (ev.code === 4403 || ev.code === 4429) {
+    if (ev.code === 4403 || ev.code === 4429 || ev.code === 4409) {
+      // 4409: this page was opened again elsewhere (another tab); fighting over the link would only
+      // make both reconnect forever, so this one stands down until it is reloaded.
       this.setState("refused", why);
       return;
     }
