@@ -8,7 +8,13 @@ from policy_support import random_poses
 
 from egoguide.hw.geometry import relative
 from egoguide.workstation.policy import actions as A
-from egoguide.workstation.policy.normalize import FeatureStats, Normalizer, NormStats, normalize_np, unnormalize_np
+from egoguide.workstation.policy.normalize import (
+    FeatureStats,
+    Normalizer,
+    NormStats,
+    normalize_np,
+    unnormalize_np,
+)
 
 
 def test_absolute_relative_absolute_round_trip_is_exact(rng):

@@ -45,13 +45,14 @@ _RX_PI = np.diag([1.0, -1.0, -1.0])  # camera z (optical axis) points down at th
 
 
 def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """OpenCV camera axes: z forward, x right, y down."""
+    """(N,3) eyes looking at one point -> (N,3,3) rotations, OpenCV camera axes (z forward, x right,
+    y down)."""
     z = target - eye
-    z = z / np.linalg.norm(z)
+    z = z / np.linalg.norm(z, axis=-1, keepdims=True)
     x = np.cross(z, np.array([0.0, 0.0, 1.0]))
-    x = x / np.linalg.norm(x)
+    x = x / np.linalg.norm(x, axis=-1, keepdims=True)
     y = np.cross(z, x)
-    return np.stack([x, y, z], axis=1)
+    return np.stack([x, y, z], axis=-1)
 
 
 @lru_cache(maxsize=8)
@@ -155,7 +156,7 @@ class SyntheticSource:
         head_off = g.uniform(-0.02, 0.02, size=3)
         phase = g.uniform(0, 2 * math.pi)
         n, dt, speed, yaw_rate = self.length, 1.0 / FPS, 0.4, (0.4 if self.rotate else 0.0)
-        wrist_p, wrist_r, head_p, head_r, width = [], [], [], [], []
+        wrist_p, wrist_r, head_p, width = [], [], [], []
         w, arrived = 0.08, False
         for i in range(n):
             wrist_p.append(p.copy())
@@ -164,7 +165,6 @@ class SyntheticSource:
             hp = HEAD_POS + head_off + 0.005 * np.array([math.sin(0.9 * i * dt * 6 + phase),
                                                          math.cos(0.7 * i * dt * 6 + phase), 0.0])
             head_p.append(hp)
-            head_r.append(_look_at(hp, np.array([0.0, 0.0, 0.0])))
             d = goal - p
             dist = float(np.linalg.norm(d))
             if i < self.dwell - 1:  # a common lead-in (lifting slowly), the same in every episode
@@ -177,7 +177,8 @@ class SyntheticSource:
             if arrived:
                 w = max(0.02, w - 0.015)
         wp, wr = np.array(wrist_p), np.array(wrist_r)
-        hpa, hra = np.array(head_p), np.array(head_r)
+        hpa = np.array(head_p)
+        hra = _look_at(hpa, np.zeros(3))
         missing = np.zeros(n, dtype=np.int64)
         if self.drop > 0:
             missing[g.random(n) < self.drop] = 4  # Missing.WRIST_POSE
