@@ -8,8 +8,10 @@ passthrough feed.
 Figures:
 - pose messages per second the page sustains: the scripted source asked for R samples/s (72 = the
   Quest's display rate, then far above it); delivered = HeadsetPackets the edge's headset link took in
-  per second, and what the page dropped on the way (queue overflow, stale). Without and with HMAC
-  (SubtleCrypto signs every message): the unsigned run is the baseline, side by side.
+  per second; dropped = what the page's link gave up (queue overflow, poses gone stale before their
+  turn); skipped = samples the source never made because the page's timers stalled for more than
+  50 ms (an XR device drops such frames too). Without and with HMAC (SubtleCrypto signs every
+  message): the unsigned run is the baseline, side by side.
 - pose-to-edge latency p50/p99 on loopback: arrival at the edge (edge clock) minus the sample's time
   (page clock), with the page-edge clock offset measured directly (best of several round trips
   through the browser), so the figure does not depend on the edge's own clock estimate. Includes the
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import tempfile
@@ -135,6 +138,11 @@ def table(res: dict[str, Any]) -> str:
         lines.append(f"{'yes' if r['hmac'] else 'no':6} {r['rate_hz']:>9} "
                      f"{f(r['delivered_hz']):>12} {100 * r['dropped_share']:>7.2f}% {r['source_skipped']:>8} "
                      f"{f(r['latency_ms']['p50'], 2):>15} {f(r['latency_ms']['p99'], 2):>8}")
+    for hmac in (False, True):
+        ok = [r["rate_hz"] for r in res["poses"] if r["hmac"] == hmac and r["dropped_share"] < 0.01
+              and r["delivered_hz"] >= 0.97 * r["rate_hz"]]
+        lines.append(f"sustained {'with' if hmac else 'without'} HMAC: {max(ok) if ok else '-'} poses/s "
+                     "(the highest rate asked that arrived whole, under 1 % dropped)")
     c = res["camera"]
     lines += ["", "camera (Chromium fake device, 30 fps) -> JPEG in the page -> edge",
               f"  captured {f(c['captured_hz'])} fps, reached the edge {f(c['delivered_hz'])} fps at {c['size']}, "
@@ -153,7 +161,7 @@ def main() -> int:
     from playwright.sync_api import sync_playwright
 
     secs = 2.0 if args.quick else 4.0
-    rates = [72, 1000, 4000] if not args.quick else [72, 1000]
+    rates = [72, 1000, 2000, 4000] if not args.quick else [72, 1000]
     res: dict[str, Any] = {"machine": platform.machine(), "python": platform.python_version(), "poses": []}
     with tempfile.TemporaryDirectory() as tmp, sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=BROWSER_ARGS)
@@ -175,6 +183,15 @@ def main() -> int:
         finally:
             rig.close()
         browser.close()
+    res["sustained_hz"] = {
+        "plain": max([r["rate_hz"] for r in res["poses"] if not r["hmac"] and r["dropped_share"] < 0.01
+                      and r["delivered_hz"] >= 0.97 * r["rate_hz"]], default=None),
+        "hmac": max([r["rate_hz"] for r in res["poses"] if r["hmac"] and r["dropped_share"] < 0.01
+                     and r["delivered_hz"] >= 0.97 * r["rate_hz"]], default=None)}
+    try:
+        res["load_average"] = list(os.getloadavg())  # a shared machine's figures depend on it
+    except OSError:
+        pass
     print(table(res))
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(res, indent=2))

@@ -303,25 +303,31 @@ class HeadsetWebServer:
         except PairingRefused as e:
             await self._refuse(conn, e.code, e.reason)
             return
-        out: asyncio.Queue[bytes] = asyncio.Queue()
-        peer, old = self.transport.attach(session, conn, out, f"{ip}:{remote[1] if remote else 0}")
-        if old is not None:
-            asyncio.ensure_future(old.close(REPLACED, "replaced by a newer connection of the same page"))
-        writer = asyncio.ensure_future(self._writer(conn, out))
         lim = self.limits
         _set_max_size(conn, lim.max_message_bytes)  # paired: the protocol's own limit from now on
         try:
+            # The welcome goes before the link can send anything (clock sync) to this connection.
             await conn.send(json.dumps({
                 "op": "welcome", "token": token, "sender": session.sender, "session": session.sid,
                 "key": session.key.hex() if session.key else None, "config": self.cfg.page_config(),
                 "limits": {"max_message_bytes": lim.max_message_bytes, "max_string": lim.max_string,
                            "max_list": lim.max_list},
             }))
+        except ConnectionClosed:
+            return
+        out: asyncio.Queue[bytes] = asyncio.Queue()
+        peer, old = self.transport.attach(session, conn, out, f"{ip}:{remote[1] if remote else 0}")
+        if old is not None:
+            asyncio.ensure_future(old.close(REPLACED, "replaced by a newer connection of the same page"))
+        writer = asyncio.ensure_future(self._writer(conn, out))
+        try:
             if self.transport.last_task_list is not None:
                 self.transport.send_to(peer, self.transport.last_task_list)
             log.info("headset page %s connected from %s", session.sid, ip)
             async for message in conn:
                 recv_t = time.monotonic_ns()
+                if peer.conn is not conn:
+                    break  # replaced by a newer connection: what is still buffered here is older than it
                 if isinstance(message, str):
                     self.transport.feed_error(peer, ProtocolError("text frame: after the hello every message is a "
                                                                   "binary protocol envelope"), recv_t)

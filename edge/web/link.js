@@ -22,8 +22,10 @@ const TOKEN_KEY = "egoguide.session";
 export const LINK_DEFAULTS = {
   maxQueue: 48, // packets waiting (about 0.7 s at 72 Hz); beyond this the oldest pose goes
   maxQueueImageBytes: 1.5e6, // images waiting in the queue; beyond this the oldest image goes
-  poseHighWater: 512 * 1024, // socket buffer above which the pump waits
-  imageHighWater: 160 * 1024, // socket buffer above which images are not sent (and not captured)
+  // The socket's own buffer is a queue too: poses wait behind everything in it. At 2.5 MB/s (a busy
+  // Wi-Fi link) 128 KiB is 50 ms; an image goes only into a buffer below 64 KiB.
+  poseHighWater: 128 * 1024, // socket buffer above which the pump waits
+  imageHighWater: 64 * 1024, // socket buffer above which images are not sent (and not captured)
   maxImageAgeMs: 300, // an image older than this when its turn comes is not worth sending
   maxPoseAgeMs: 200, // nor a pose: the edge pairs frames within milliseconds; late ones only mislead
   silenceMs: 3000, // no frame from the edge for this long: the socket is dead
