@@ -179,6 +179,7 @@ def bench_scoring(sizes: list[int], dims: list[int], bw: float, reps: int) -> li
             # Below ~100k the rows stay in the last-level cache between frames, so the DRAM bound is moot.
             bound = read_mb / 1e3 / bw * 1e3 if n >= 100_000 else None
             rows.append({"dim": d, "items": n, "ours_ms": to["p50_ms"], "ours_p99_ms": to["p99_ms"],
+                         "ours_min_ms": to["min_ms"], "faiss_min_ms": tf["min_ms"],
                          "faiss_flat_ms": tf["p50_ms"], "ratio_vs_faiss": to["p50_ms"] / tf["p50_ms"],
                          "pose_ms": tp["p50_ms"], "read_mb": read_mb, "bandwidth_bound_ms": bound})
             print(f"  scoring D={d:<4} n={n:>7}: ours {to['p50_ms']:7.2f} ms (p99 {to['p99_ms']:.2f})  faiss flat "
@@ -286,26 +287,40 @@ def bench_update(n: int, dims: list[int], episode_frames: int, memory_rate_frame
             new = allx[n:n + episode_frames:episode_frames // b][:b]
             for dtype in ("float32", "float16") if b < episode_frames else ("float32",):
                 times, merged = [], []
-                for rep in range(2):
+                for rep in range(3):
                     mem = install(feature_memory(d, k=K, storage_dtype=dtype, capacity=n + 4096), x, g, top)
                     t0 = time.perf_counter()
                     st = mem.add(new, f"new{rep}")
                     times.append(time.perf_counter() - t0)
                     merged.append(st.merged)
                     del mem
+                cpu1 = []
+                if dtype == "float32":  # the work itself: one BLAS thread, CPU time of this thread
+                    from threadpoolctl import threadpool_limits
+
+                    for rep in range(2):
+                        mem = install(feature_memory(d, k=K, capacity=n + 4096), x, g, top)
+                        with threadpool_limits(1, "blas"):
+                            c0 = time.thread_time()
+                            mem.add(new, f"cpu{rep}")
+                            cpu1.append(time.thread_time() - c0)
+                        del mem
                 out.append({"dim": d, "items": n, "added": b, "dtype": dtype, "ms": 1e3 * float(np.median(times)),
-                            "merged_rows": int(np.median(merged))})
-                print(f"  update D={d} n={n} +{b:>3} items {dtype}: {out[-1]['ms']:7.1f} ms per memory "
-                      f"({out[-1]['merged_rows']} stored items' reference changed)", flush=True)
+                            "min_ms": 1e3 * float(np.min(times)), "merged_rows": int(np.median(merged)),
+                            "cpu_1thread_ms": 1e3 * float(np.median(cpu1)) if cpu1 else None})
+                c1 = f", 1-thread CPU {out[-1]['cpu_1thread_ms']:.1f} ms" if cpu1 else ""
+                print(f"  update D={d} n={n} +{b:>3} items {dtype}: {out[-1]['ms']:7.1f} ms per memory (best "
+                      f"{out[-1]['min_ms']:.1f}{c1}; {out[-1]['merged_rows']} stored items' reference changed)",
+                      flush=True)
     pm_t = []
-    for rep in range(2):
+    for rep in range(3):
         pm = pose_memory(n)
         p, _ = synth_poses(episode_frames, 11)
         t0 = time.perf_counter()
         pm.add(p[:episode_frames // memory_rate_frames], f"new{rep}")
         pm_t.append(time.perf_counter() - t0)
     out.append({"dim": 7, "items": n, "added": episode_frames // memory_rate_frames, "dtype": "pose",
-                "ms": 1e3 * float(np.median(pm_t)), "merged_rows": 0})
+                "ms": 1e3 * float(np.median(pm_t)), "min_ms": 1e3 * float(np.min(pm_t)), "merged_rows": 0})
     print(f"  update pose n={n} +{episode_frames // memory_rate_frames} poses: {out[-1]['ms']:.1f} ms", flush=True)
     return out
 
@@ -444,22 +459,26 @@ def main() -> int:
     RESULTS.write_text(json.dumps(res, indent=1))
 
     print()
-    print(f"{'D':>4} {'items':>7} | {'ours ms':>8} {'faiss ms':>9} {'ratio':>6} {'goal':>5} | {'pose ms':>7} | "
-          f"{'reads MB':>8} {'bw bound ms':>11}")
+    print(f"{'D':>4} {'items':>7} | {'ours ms':>8} {'faiss ms':>9} {'ratio':>6} {'goal':>5} | {'best ours':>9} "
+          f"{'best faiss':>10} | {'pose ms':>7} | {'reads MB':>8} {'bw bound ms':>11}")
     for r in res["scoring"]:
         ok = "ok" if r["ratio_vs_faiss"] <= 1.5 and (r["items"] != 10_000 or r["ours_ms"] <= 20) else "MISS"
         bound = f"{r['bandwidth_bound_ms']:>11.1f}" if r["bandwidth_bound_ms"] else f"{'(cached)':>11}"
         print(f"{r['dim']:>4} {r['items']:>7} | {r['ours_ms']:>8.2f} {r['faiss_flat_ms']:>9.2f} "
-              f"{r['ratio_vs_faiss']:>6.2f} {ok:>5} | {r['pose_ms']:>7.2f} | {r['read_mb']:>8.0f} {bound}")
+              f"{r['ratio_vs_faiss']:>6.2f} {ok:>5} | {r['ours_min_ms']:>9.2f} {r['faiss_min_ms']:>10.2f} | "
+              f"{r['pose_ms']:>7.2f} | {r['read_mb']:>8.0f} {bound}")
     print()
-    print(f"{'update at ' + str(big) + ' items':<28} {'added':>5} {'ms/memory':>10} {'merged':>7}")
+    print(f"{'update at ' + str(big) + ' items':<28} {'added':>5} {'ms/memory':>10} {'best':>7} {'1-thr CPU':>9} "
+          f"{'merged':>7}")
     for r in res["update"]:
-        print(f"  D={r['dim']:<4} {r['dtype']:<18} {r['added']:>5} {r['ms']:>10.1f} {r['merged_rows']:>7}")
+        c1 = f"{r['cpu_1thread_ms']:>9.1f}" if r.get("cpu_1thread_ms") else f"{'':>9}"
+        print(f"  D={r['dim']:<4} {r['dtype']:<18} {r['added']:>5} {r['ms']:>10.1f} {r['min_ms']:>7.1f} {c1} "
+              f"{r['merged_rows']:>7}")
     upd = {(r["dim"], r["added"], r["dtype"]): r["ms"] for r in res["update"]}
     pose_ms = res["update"][-1]["ms"]
     for d in (384, 768):
         for b in (20, 200):
-            tot = 4 * upd[(d, b, "float32")] + pose_ms
+            tot = 4 * upd[(d, b, "float32")] + pose_ms  # medians
             res.setdefault("update_episode_total_ms", {})[f"D{d}_{b}items"] = tot
             print(f"  whole episode, 4 memories D={d} + pose, +{b} items: {tot:.0f} ms"
                   + ("  (200 frames downsampled to the default 2 Hz)" if b == 20 else "  (every frame)"))

@@ -193,7 +193,7 @@ def test_a_failing_publish_or_bad_frame_does_not_stop_the_loop(rng):
         assert "undecodable" in calls[1].status and calls[1].wrist_novelty is None
         svc.episode_accepted(object())  # not an episode: counted, nothing else happens
         svc.offer_frame("edge-1", fr[2])
-        assert wait_for(lambda: len(calls) == 3)
+        assert wait_for(lambda: len(calls) == 3) and svc.wait_idle(10)
         assert svc.stats.publish_errors == 1 and svc.stats.episodes_failed == 1 and svc.stats.published == 2
     finally:
         svc.stop()

@@ -94,7 +94,7 @@ class GuidanceService(FrameConsumer):
         self._pending_start: dict[tuple[str, int], str] = {}  # (rig, first frame index) -> episode id
         self._start_guidance: dict[str, Guidance] = {}  # episode id -> its start guidance
         self._episodes: queue.Queue[EpisodeData | None] = queue.Queue()
-        self._busy = 0  # episodes being processed
+        self._in_progress = False  # a frame is being scored (for wait_idle)
         self._stopped = False
         self._threads: list[threading.Thread] = []
 
@@ -211,7 +211,7 @@ class GuidanceService(FrameConsumer):
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             with self._cv:
-                frames = bool(self._slots or self._starts)
+                frames = bool(self._slots or self._starts or self._in_progress)
             if not frames and self._episodes.unfinished_tasks == 0:
                 return True
             time.sleep(0.01)
@@ -247,6 +247,7 @@ class GuidanceService(FrameConsumer):
                     slot = self._starts.pop(rig)
                     if self._slots.get(rig) is slot:
                         del self._slots[rig]
+                    self._in_progress = True
                     return rig, slot, True
                 wait = None
                 for rig in list(self._slots):
@@ -259,6 +260,7 @@ class GuidanceService(FrameConsumer):
                     if due <= now:
                         del self._slots[rig]
                         self._next_ok[rig] = now + period
+                        self._in_progress = True
                         return rig, slot, False
                     wait = due - now if wait is None else min(wait, due - now)
                 self._cv.wait(timeout=None if wait is None else wait / 1e9)
@@ -275,6 +277,8 @@ class GuidanceService(FrameConsumer):
             except Exception:  # noqa: BLE001 - counted and logged; the loop goes on
                 self.stats.score_errors += 1
                 log.exception("guidance: scoring a frame from %s failed", rig)
+            finally:
+                self._in_progress = False
 
     def _session_for(self, rig: str) -> str:
         return self._rig_session.get(rig, self.session)
@@ -308,12 +312,17 @@ class GuidanceService(FrameConsumer):
         fn = self._publish_fn or (self.ctx.publish if self.ctx is not None else None)
         if fn is None:
             return
+        before = self._last_pub.get(rig)
+        self._last_pub[rig] = self.clock_ns()  # before sending: the rig may act on it before fn returns
         try:
             fn(rig, g)
             self.stats.published += 1
-            self._last_pub[rig] = self.clock_ns()
         except Exception:  # noqa: BLE001 - a failing link must not stop scoring
             self.stats.publish_errors += 1
+            if before is None:
+                self._last_pub.pop(rig, None)
+            else:
+                self._last_pub[rig] = before
             log.exception("guidance: publishing to %s failed", rig)
 
     def _find_in_history(self, rig: str, index: int) -> Guidance | None:
