@@ -31,7 +31,7 @@ from typing import Any
 from egoguide.protocol import DEFAULT_LIMITS, DeviceInfo, Limits, OversizeError, ProtocolError
 
 from .config import parse_hostport
-from .pairing import BAD_HELLO, REPLACED, Pairing, PairingConfig, PairingRefused
+from .pairing import BAD_HELLO, NOT_PAIRED, REPLACED, Pairing, PairingConfig, PairingRefused
 from .tls import ensure_self_signed, page_addresses, server_context
 from .webconfig import WebSection
 from .weblink import HeadsetMux, WebSocketTransport
@@ -47,6 +47,7 @@ CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; c
                  ".json": "application/json", ".ico": "image/x-icon", ".webmanifest": "application/manifest+json"}
 HELLO_TIMEOUT_S = 10.0
 MAX_HELLO = 2048
+FORGET = '{"op": "forget"}'  # the one text message allowed after the hello
 MAX_CONNECTIONS = 32  # sockets open at once, paired or not: a flood of connections cannot pile up
 MAX_STATIC_BYTES = 4 * 1024 * 1024
 SECURITY_HEADERS = [
@@ -329,6 +330,13 @@ class HeadsetWebServer:
                 if peer.conn is not conn:
                     break  # replaced by a newer connection: what is still buffered here is older than it
                 if isinstance(message, str):
+                    if message == FORGET:  # the page's "Forget pairing": its token dies here too
+                        with self._lock:
+                            self.pairing.revoke(session.sid)
+                        self.transport.forget(session.sid)
+                        log.info("headset page %s unpaired itself", session.sid)
+                        await conn.close(NOT_PAIRED, "unpaired at the page's request")
+                        break
                     self.transport.feed_error(peer, ProtocolError("text frame: after the hello every message is a "
                                                                   "binary protocol envelope"), recv_t)
                     continue

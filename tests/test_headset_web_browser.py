@@ -233,6 +233,12 @@ def test_the_page_reconnects_by_itself_after_the_link_drops(context, rig):
     assert wait_until(lambda: rig.link.stats.packets > n + 30, 3.0)
     t = time.monotonic_ns()
     assert rig.frames_after(t, 5, pred=lambda f: f.head_pose is not None)
+    # "Forget pairing": the page is back at the code, and the edge no longer knows its session
+    sid = peer.sid
+    page.click("#unpair")
+    page.wait_for_function("() => document.body.dataset.link === 'unpaired'")
+    assert page.is_visible("#pair-form") and not page.evaluate("() => window.egoguide.link.token")
+    assert wait_until(lambda: all(s.sid != sid for s in rig.web.pairing.sessions.values()))
     page.close()
 
 

@@ -105,6 +105,17 @@ def test_a_token_resumes_without_a_code_and_unknown_ones_are_refused(rig):
     assert e.value.code == NOT_PAIRED and "not paired" in e.value.reason
 
 
+def test_a_page_that_forgets_its_pairing_kills_its_token(rig):
+    c = paired(rig)
+    token = c.welcome["token"]
+    c.send_raw('{"op": "forget"}')
+    assert wait_until(lambda: c.closed is not None)
+    assert c.closed.code == NOT_PAIRED
+    with pytest.raises(Closed) as e:
+        PageClient(ws_url(rig)).resume(token)
+    assert e.value.code == NOT_PAIRED
+
+
 def test_unpaired_sockets_get_nothing_in(rig):
     n0 = rig.link.stats.packets
     raw = PageClient(ws_url(rig))

@@ -288,6 +288,8 @@ export class EdgeLink {
 
   forget() {
     this.token = "";
-    if (this.ws) this.ws.close(1000, "unpaired by the user");
+    // the edge revokes the session too, so the token is worthless wherever it may have been copied
+    if (this.isOpen()) this.ws.send('{"op": "forget"}');
+    else if (this.ws) this.ws.close(1000, "unpaired by the user");
   }
 }
