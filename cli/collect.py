@@ -81,7 +81,8 @@ class EpisodeTruth:
     success: bool
     progress: float
     termination: str
-    frames: int
+    recorded_steps: int  # steps the simulator recorded (the frames the recorder should have stored)
+    frames: int  # frames in the store
     status: str
     reasons: list[str]
     adjusted: list[str]
@@ -285,7 +286,7 @@ def collect(cfg: CollectConfig, progress: Callable[[EpisodeTruth, CollectResult]
                 t = EpisodeTruth(
                     episode_id=eid, index=i, seed=ep.seed, task=ep.task, mode=ep.mode, partial=ep.partial,
                     start_stage=ep.start_stage, success=bool(ep.success), progress=float(ep.progress),
-                    termination=str(ep.termination), frames=row.frames if row else 0,
+                    termination=str(ep.termination), recorded_steps=len(ep.recorded), frames=row.frames if row else 0,
                     status=row.status if row else "missing", reasons=row.reason_codes if row else [],
                     adjusted=list(ep.start.adjusted), scores=[list(s) for s in ep.scores], choice=int(ep.choice),
                     dropout=dropout)

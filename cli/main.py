@@ -38,6 +38,7 @@ COMMANDS: dict[str, tuple[str, str] | tuple[str, str, tuple[str, ...]]] = {
     "guidance": ("egoguide.workstation.guidance.cli", "guidance encoders and memories: check, inspect, rebuild"),
     "sim": ("egoguide.hw.sim.cli", "the simulated world: tasks, snapshots, a simulated person at the headset",
             ("egoguide.cli.collect",)),
+    "demo": ("egoguide.cli.demo", "the whole system on this machine: simulated person, edge, workstation"),
 }
 
 
