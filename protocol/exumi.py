@@ -7,6 +7,10 @@ every 10 ms, to UDP port 12346). ``Y``/``N`` is the app's recording toggle (the 
 button); the seven numbers are the wrist (controller) position in metres and its rotation quaternion
 in Unity's world frame, formatted by C#'s ``float.ToString()``. See SPEC.md §9.
 
+Unity's frame is left-handed (x right, y up, z forward); EgoGuide poses use the right-handed OpenXR
+convention (x right, y up, z backward), so z is mirrored: position (x, y, -z), quaternion
+(-qx, -qy, qz, qw). The mapping is its own inverse; ``format_exumi`` applies it the other way.
+
 exUMI streams only the wrist pose, so the resulting ``HeadsetPacket`` carries an identity head pose with
 ``head_valid=False``. The app sends no time stamp: the receive time (receiver's clock) stands in.
 """
@@ -58,16 +62,22 @@ def parse_exumi(data: bytes | bytearray | memoryview, recv_t_ns: int, limits: Li
     for p in nums:
         if _NUMBER.fullmatch(p) is None:
             raise TextFormatError(f"exUMI pose field {p[:16]!r} is not a decimal number")
-    vals = [float(p) for p in nums]  # an overflowing exponent gives inf, which pose_from_wire refuses
-    wrist = pose_from_wire(vals, limits, "exumi.pose")
+    x, y, z, qx, qy, qz, qw = (float(p) for p in nums)  # an overflowing exponent gives inf: refused below
+    wrist = pose_from_wire(unity_to_egoguide([x, y, z, qx, qy, qz, qw]), limits, "exumi.pose")
     return HeadsetPacket(
         t_ns=recv_t_ns, head=Pose(), wrist=wrist, head_valid=False, wrist_valid=True,
         recording=(flag == "Y") if recording is None else recording,
     )
 
 
+def unity_to_egoguide(v: list[float]) -> list[float]:
+    """[x, y, z, qx, qy, qz, qw] between Unity's left-handed frame and EgoGuide's right-handed one
+    (z mirrored). Its own inverse. (0.0 - v keeps -0.0 out, so mirrored zeros print as "0".)"""
+    x, y, z, qx, qy, qz, qw = v
+    return [x, y, 0.0 - z, 0.0 - qx, 0.0 - qy, qz, qw]
+
+
 def format_exumi(pose: Pose, recording: bool = False) -> bytes:
-    """The datagram exUMI's app would send for ``pose`` (for emulators and tests)."""
-    p, q = pose.position, pose.orientation
-    return "EE,{},{:.7g},{:.7g},{:.7g},{:.7g},{:.7g},{:.7g},{:.7g}".format(
-        "Y" if recording else "N", *p, *q).encode()
+    """The datagram exUMI's app would send for ``pose`` (for emulators and tests): Unity's frame."""
+    v = unity_to_egoguide([*pose.position, *pose.orientation])
+    return "EE,{},{:.7g},{:.7g},{:.7g},{:.7g},{:.7g},{:.7g},{:.7g}".format("Y" if recording else "N", *v).encode()

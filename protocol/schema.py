@@ -1,6 +1,6 @@
 """The schema layer: each message dataclass gets a generated body encoder and decoder.
 
-Bodies are msgpack maps keyed by field name (SPEC.md §4), so a newer minor version can add fields
+Bodies are msgpack maps keyed by field name (SPEC.md §5; versioning §4), so a newer minor version can add fields
 (with defaults) that older readers ignore. At registration time we read the class's type hints and
 write one flat Python function per direction with ``exec`` — every field's type check, limit check
 and range check inlined, constructing the frozen dataclass with ``object.__new__`` and one ``__dict__``
@@ -20,6 +20,7 @@ Supported field types: ``int`` (int64), ``float`` (float64, finite), ``bool``, `
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 import operator
 import os
@@ -190,6 +191,35 @@ def fields_of(cls: type) -> list[FieldInfo]:
             wire=not f.name.startswith("_") and f.init,
         ))
     return out
+
+
+def wire_type_name(tp: Any) -> str:
+    """How SPEC.md names a field's wire type."""
+    inner = _unwrap_optional(tp)
+    opt = " \\| nil" if inner is not tp else ""
+    names = {int: "int64", float: "float64", bool: "bool", str: "str", bytes: "bin", Pose: "Pose", Image: "Image",
+             np.ndarray: "Array"}
+    if inner in names:
+        return names[inner] + opt
+    origin = typing.get_origin(inner)
+    if origin is list:
+        return f"array of {wire_type_name(typing.get_args(inner)[0])}" + opt
+    if origin is dict:
+        return f"map str → {wire_type_name(typing.get_args(inner)[1])}" + opt
+    return getattr(inner, "__name__", str(inner)) + opt
+
+
+def default_text(info: FieldInfo) -> str:
+    """A field's default as SPEC.md writes it: "required", "nil", or the value in JSON."""
+    import json
+
+    if info.required:
+        return "required"
+    if info.default is None:
+        return "nil"
+    if isinstance(info.default, enum.Enum):
+        return str(int(info.default))
+    return json.dumps(info.default)
 
 
 def _unwrap_optional(tp: Any) -> Any:

@@ -1,6 +1,6 @@
 """Value types carried inside message bodies: poses, JPEG images and numeric arrays.
 
-Wire forms (see SPEC.md §5):
+Wire forms (see SPEC.md §7):
 - ``Pose``  -> array of 7 float64 ``[x, y, z, qx, qy, qz, qw]`` (metres, unit quaternion, Hamilton, xyzw)
 - ``Image`` -> map ``{"fmt": "jpeg", "w": int, "h": int, "data": bin}`` (keys in that order)
 - ``Array`` -> map ``{"dtype": "<f4", "shape": [int...], "data": bin}`` (little-endian, C order)

@@ -437,8 +437,13 @@ def test_replay_window_handles_huge_jumps_in_sequence():
 def test_exumi_datagrams_become_headset_packets():
     p = parse_exumi(b"EE,Y,0.1234567,1.5,-0.2,0,0.3826834,0,0.9238795\n", recv_t_ns=99)
     assert p.t_ns == 99 and p.recording is True and p.wrist_valid and not p.head_valid
-    assert p.wrist.position == (0.1234567, 1.5, -0.2)
+    assert p.wrist.position == (0.1234567, 1.5, 0.2)  # Unity's left-handed z mirrored into EgoGuide's frame
     assert abs(math.fsum(x * x for x in p.wrist.orientation) - 1.0) < 1e-12
+    # a Unity rotation of +90 deg about its y axis is -90 deg about y in the right-handed frame
+    s = math.sqrt(0.5)
+    yaw = parse_exumi(f"EE,N,0,0,1,0,{s},0,{s}".encode(), 0).wrist
+    assert yaw.position == (0.0, 0.0, -1.0)
+    assert np.allclose(yaw.orientation, (0.0, -s, 0.0, s))
     assert parse_exumi(b"EE,N,1e-05,0,0,0,0,0,1", 0).recording is False
     assert parse_exumi(b"EE,N,1,2,3,0,0,0,1", 0, recording=True).recording is True
     back = parse_exumi(format_exumi(WRIST, recording=True), 0)
