@@ -218,7 +218,7 @@ def default_text(info: FieldInfo) -> str:
     if info.default is None:
         return "nil"
     if isinstance(info.default, enum.Enum):
-        return str(int(info.default))
+        return str(info.default.value)
     return json.dumps(info.default)
 
 
