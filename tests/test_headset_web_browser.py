@@ -335,3 +335,25 @@ def test_webxr_frames_become_samples_and_the_panel_is_drawn_in_front_of_the_eyes
     # the quad: centred, below the line of sight (rows counted from the bottom), a few % of the view
     assert 500 < out["lit"] < 6000 and out["top"] < 100 and out["err"] == 0
     page.close()
+
+
+def test_with_an_hmac_key_the_page_signs_and_checks_everything(browser, tmp_path):
+    from egoguide.protocol import generate_key
+
+    r = WebRig(tmp_path, key=generate_key(tmp_path / "key"))
+    ctx = browser.new_context()
+    try:
+        page = open_page(ctx, r, "?source=scripted&camera=off")
+        wait_open(page)
+        assert wait_until(lambda: r.link.clock_synced, 5.0)  # clock-sync replies signed by the page
+        t = time.monotonic_ns()
+        assert r.frames_after(t, 5, pred=lambda f: f.head_pose is not None)
+        st = r.link.transport.stats
+        assert st.unauthenticated == 0 and st.replayed == 0 and st.received > 50
+        r.to_workstation(Guidance(frame_index=1, frame_t_ns=1, wrist_novelty=77.0))
+        page.wait_for_function("() => document.getElementById('wrist-value').textContent === '77'")
+        assert page.evaluate("() => window.egoguide.link.stats.badFrames") == 0
+        page.close()
+    finally:
+        ctx.close()
+        r.close()
