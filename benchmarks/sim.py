@@ -16,6 +16,8 @@ benchmarks/results/sim.json (figures not run keep their previous entry):
   unguided without images,
   unguided with wrist + head images at 96×96, guided with images (4 candidate starts per episode,
   each rendered and scored by a constant scorer: the cost of the search without a novelty model).
+- ``collect``: ``egoguide sim collect`` through the recorder, filters and store, episodes per minute per mode,
+  and the coverage of the two stored datasets (fewer episodes than ``coverage``, to keep the run short).
 - ``coverage``: guided vs unguided datasets of the same size, measured by the guidance issue's
   coverage analysis (feature covariance trace per view with the built-in encoder, wrist-pose spread)
   plus the spread of the start poses. The guided collector scores its candidate starts with the
@@ -213,8 +215,39 @@ def bench_coverage(quick: bool = False) -> dict[str, Any]:
     return {task: coverage_comparison(task, n, engine_scorer) for task in ("pick_cube", "sort")}
 
 
+def bench_collect(quick: bool = False) -> dict[str, Any]:
+    """``egoguide sim collect`` end to end (simulator -> EdgeFrames with JPEGs -> recorder -> store ->
+    filters; guided: every candidate start scored by the guidance engine, memories grown from the
+    accepted episodes): episodes per minute in each mode, then the coverage of the two stored datasets
+    (``egoguide.cli.collect.dataset_coverage``: one fresh engine measures both)."""
+    import logging
+    import tempfile
+
+    from egoguide.cli.collect import CollectConfig, collect, dataset_coverage
+
+    logging.getLogger("egoguide.workstation").setLevel(logging.WARNING)
+    n = 8 if quick else 30
+    out: dict[str, Any] = {"task": "pick_cube", "episodes_each": n, "image_size": 96}
+    with tempfile.TemporaryDirectory(prefix="bench-sim-collect-") as tmp:
+        stores = {}
+        for mode in ("unguided", "guided"):
+            root = Path(tmp) / mode
+            t0, c0 = time.perf_counter(), time.process_time()
+            r = collect(CollectConfig(task="pick_cube", mode=mode, episodes=n, out=str(root), seed=1, session=mode))
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
+            out[mode] = {"episodes_per_min": round(60 * n / dc, 1), "episodes_per_min_wall": round(60 * n / dt, 1),
+                         "accepted": r.accepted, "frames": r.frames,
+                         "success": float(np.mean([e.success for e in r.episodes]))}
+            stores[mode] = root
+        cov = dataset_coverage(stores)
+    out["coverage_rows"] = cov["rows"]
+    out["start_pose"] = cov["start_pose"]
+    out["coverage_table"] = cov["table"]
+    return out
+
+
 FIGURES: dict[str, Callable[[bool], dict[str, Any]]] = {
-    "render": bench_render, "episodes": bench_episodes, "coverage": bench_coverage,
+    "render": bench_render, "episodes": bench_episodes, "coverage": bench_coverage, "collect": bench_collect,
 }
 
 
@@ -246,6 +279,15 @@ def print_tables(res: dict[str, Any]) -> None:
             print(f"start-pose spread (position RMS): unguided {sp['unguided']['position_rms_m'] * 100:.1f} cm, "
                   f"guided {sp['guided']['position_rms_m'] * 100:.1f} cm (×{c['start_position_rms_ratio']:.2f}); "
                   f"success {c['success']['unguided']:.2f} / {c['success']['guided']:.2f}")
+    if "collect" in res:
+        c = res["collect"]
+        print(f"\negoguide sim collect ({c['task']}, {c['episodes_each']} episodes per mode, 96² images, through "
+              "recorder, filters and store): episodes per CPU-minute (per wall-minute)")
+        for mode in ("unguided", "guided"):
+            m = c[mode]
+            print(f"{mode:<10} {m['episodes_per_min']:>6.0f} ({m['episodes_per_min_wall']:>4.0f})  accepted "
+                  f"{m['accepted']}/{c['episodes_each']}, {m['frames']} frames, success {m['success']:.2f}")
+        print(c["coverage_table"])
 
 
 def main(argv: list[str] | None = None) -> int:
