@@ -11,6 +11,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from .dashboard.config import DashboardConfig
 from .filters import FilterConfig
 from .recorder import RecorderConfig, RigInfo
 from .store import StoreConfig
@@ -55,6 +56,7 @@ class WorkstationConfig:
     store: StoreConfig = field(default_factory=StoreConfig)
     filters: FilterConfig = field(default_factory=FilterConfig)
     consumers: list[dict[str, Any]] = field(default_factory=list)  # [{factory = "mod:fn", options = {}}]
+    dashboard: DashboardConfig = field(default_factory=DashboardConfig)  # the web page (workstation/dashboard)
 
     @property
     def store_path(self) -> Path:
@@ -92,6 +94,8 @@ def from_dict(d: dict[str, Any]) -> WorkstationConfig:
         if "guided" in r and r["guided"] == "auto":
             r["guided"] = None
         sub["recorder"] = _build(RecorderConfig, {**r, "rigs": rigs}, "recorder")
+    if "dashboard" in d:
+        sub["dashboard"] = _build(DashboardConfig, d.pop("dashboard"), "dashboard")
     if "consumers" in d:
         cons = d.pop("consumers")
         if not isinstance(cons, list) or not all(isinstance(c, dict) and "factory" in c for c in cons):

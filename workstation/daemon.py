@@ -48,6 +48,7 @@ class WorkstationDaemon:
         self.bus_is_ingest = False
         self._send_lock = threading.Lock()
         self.sent: dict[str, int] = {}
+        self.sent_hooks: list[Any] = []  # fn(rig, msg) after every reply sent (the dashboard watches them)
         self.send_errors = 0
         self.store: Store | None = None
         self.started = False
@@ -73,6 +74,10 @@ class WorkstationDaemon:
         self.consumers = [*self.extra_consumers, *(
             load_consumer(c["factory"], {**{k: v for k, v in c.items() if k not in ("factory", "options")},
                                          **c.get("options", {})}) for c in cfg.consumers)]
+        if cfg.dashboard.enabled:  # the web dashboard: a consumer that also reads the daemon's state
+            from .dashboard import DashboardService
+
+            self.consumers.append(DashboardService(cfg.dashboard, daemon=self))
         self.recorder = Recorder(self.store, cfg.recorder, cfg.filters, on_event=self._on_event,
                                  consumers=self.consumers)
         self.session = self.recorder.session
@@ -278,6 +283,11 @@ class WorkstationDaemon:
                     data = encode(msg, self.key, sender=self.cfg.name, clock="workstation", t_ns=time.monotonic_ns())
                 self.session_log.write(channel_for(msg.TYPE, self.cfg.ingest.channel_prefix), data)
             self.sent[msg.TYPE] = self.sent.get(msg.TYPE, 0) + 1
+        for fn in self.sent_hooks:
+            try:
+                fn(rig, msg)
+            except Exception:  # an observer's bug must not reach the loop
+                log.exception("send hook %r failed", fn)
         return ok
 
     def _on_event(self, rig: str, ev: Any) -> None:
