@@ -125,50 +125,52 @@ def encode(
     clock: str = "",
     epoch: int = 0,
     minor: int = PROTOCOL_MINOR,
+    validate: bool = False,
 ) -> bytes:
     """Encode ``msg`` in an envelope. With ``key``, append an HMAC-SHA256 tag.
 
-    Raises ``TypeError`` for an object that is not a protocol message and a ``ProtocolError`` subclass
-    for a field a receiver would refuse (wrong type, NaN/inf, non-unit quaternion, image size that does
-    not match its JPEG, out-of-range or unknown enumerated value). Size limits are not applied here.
+    Raises ``TypeError`` for an object that is not a protocol message, and a ``ProtocolError`` subclass
+    for what it checks: NaN/inf in floats and poses, non-unit quaternions, enumerations and ranges, and
+    any value msgpack cannot represent (numpy scalars are converted). With ``validate=True`` it runs
+    every check a receiver runs except the size limits: the type of every field and each image's size
+    against its JPEG header too. Those are off by default because they cost as much as the rest of the
+    encode, and the receiver makes them anyway (an invalid message is refused there, never misread).
     """
     try:
-        to_wire = msg._to_wire
+        to_wire = msg._to_wire_checked if validate else msg._to_wire
         tname = msg.TYPE
     except AttributeError:
         raise TypeError(f"{type(msg).__name__} is not a protocol message") from None
-    blobs: list[bytes] = []
-    body = to_wire(msg, blobs)
     if t_ns is None:
         t_ns = time.time_ns()
     if not (type(sender) is str and type(clock) is str and type(seq) is int and type(t_ns) is int
             and type(epoch) is int and type(minor) is int and 0 <= seq <= _MAX_ID and 0 <= epoch <= _MAX_ID
             and _INT64_MIN <= t_ns <= _MAX_ID and 0 <= minor <= 255):
         raise _bad_envelope(sender, seq, t_ns, clock, epoch, minor)
+    blobs: list[bytes] = []
     env = {"v": [1, minor], "type": tname, "src": sender, "epoch": epoch, "seq": seq, "t": t_ns,
-           "clk": clock, "body": body}
-    if key is None or not key:
-        try:
-            packed = _local.packer.pack(env)
-        except (AttributeError, OverflowError):  # no Packer in this thread yet, or an int out of range
-            packed = _pack(env)
-        if not blobs:
-            return packed  # type: ignore[no-any-return]
-        chunks = _splice(packed, blobs)
-        if chunks is not None:
-            return b"".join(chunks)
-        env["body"] = msg._to_body(msg)  # the placeholder turned up elsewhere too: pack the plain body
-        return _pack(env)
-    k = _key_bytes(key)
-    env["tag"] = _TAG_PLACEHOLDER
-    packed = _pack(env)
+           "clk": clock, "body": None}
+    k = None if key is None or not key else _key_bytes(key)
+    if k is not None:
+        env["tag"] = _TAG_PLACEHOLDER
+    try:
+        env["body"] = to_wire(msg, blobs)
+        packed = _local.packer.pack(env)
+    except (TypeError, ValueError, OverflowError, AttributeError):
+        # No Packer in this thread yet, or a value the lean encoder passed through that msgpack cannot
+        # represent (a numpy scalar, a wrong type): the checking encoder converts it or says what is wrong.
+        blobs = []
+        env["body"] = msg._to_wire_checked(msg, blobs)
+        packed = _pack(env)
     chunks = _splice(packed, blobs) if blobs else [packed]
-    if chunks is None:
+    if chunks is None:  # the placeholder turned up elsewhere too: pack the plain body instead
         env["body"] = msg._to_body(msg)
         chunks = [_pack(env)]
+    if k is None:
+        return chunks[0] if len(chunks) == 1 else b"".join(chunks)
     # The tag covers every byte before its own 32; feed the chunks to the HMAC without joining them.
     chunks[-1] = chunks[-1][:-TAG_LEN]
-    h = hmac.new(k, None, _sha256)  # type: ignore[arg-type]
+    h = hmac.new(k, None, _sha256)
     for c in chunks:
         h.update(c)
     chunks.append(h.digest())
@@ -394,7 +396,8 @@ class Encoder:
     """Stamps outgoing messages for one sender: sequence numbers, clock id, epoch and key."""
 
     def __init__(self, sender: str, clock: str, key: bytes | str | None = None, epoch: int | None = None,
-                 clock_ns: Any = time.monotonic_ns) -> None:
+                 clock_ns: Any = time.monotonic_ns, validate: bool = False) -> None:
+        self.validate = validate  # run every receiver check on each message sent (see encode)
         self.sender = sender
         self.clock = clock
         self.key = _key_bytes(key)
@@ -407,5 +410,5 @@ class Encoder:
         with self._lock:
             self.seq += 1
             seq = self.seq
-        return encode(msg, self.key, sender=self.sender, seq=seq,
-                      t_ns=self._now() if t_ns is None else t_ns, clock=self.clock, epoch=self.epoch)
+        return encode(msg, self.key, sender=self.sender, seq=seq, t_ns=self._now() if t_ns is None else t_ns,
+                      clock=self.clock, epoch=self.epoch, validate=self.validate)

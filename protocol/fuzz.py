@@ -122,6 +122,9 @@ def _accepted(env: Any) -> None:
     """Invariant for an accepted message: it re-encodes, and that encoding is a fixpoint."""
     again = encode(env.msg, sender=env.sender, seq=env.seq, t_ns=env.t_ns, clock=env.clock, epoch=env.epoch,
                    minor=env.version[1])
+    checked = encode(env.msg, sender=env.sender, seq=env.seq, t_ns=env.t_ns, clock=env.clock, epoch=env.epoch,
+                     minor=env.version[1], validate=True)
+    assert checked == again, "the lean and the checking encoder disagree"
     env2 = decode_envelope(again)
     assert env2.msg == env.msg, f"re-decoded message differs: {env2.msg!r} != {env.msg!r}"
     again2 = encode(env2.msg, sender=env.sender, seq=env.seq, t_ns=env.t_ns, clock=env.clock,

@@ -25,6 +25,7 @@ def message(name: str):
         cls._to_body = staticmethod(enc)  # type: ignore[attr-defined]
         cls._from_body = staticmethod(dec)  # type: ignore[attr-defined]
         cls._to_wire = staticmethod(wire_encoder(cls))  # type: ignore[attr-defined]  # the codec's fast path
+        cls._to_wire_checked = staticmethod(wire_encoder(cls, checked=True))  # type: ignore[attr-defined]
         if name in MESSAGE_TYPES:
             raise RuntimeError(f"duplicate message type {name}")
         MESSAGE_TYPES[name] = cls

@@ -1,20 +1,22 @@
 """The schema layer: each message dataclass gets a generated body encoder and decoder.
 
-Bodies are msgpack maps keyed by field name (SPEC.md §5; versioning §4), so a newer minor version can add fields
-(with defaults) that older readers ignore. At registration time we read the class's type hints and
-write one flat Python function per direction with ``exec`` — every field's type check, limit check
-and range check inlined, constructing the frozen dataclass with ``object.__new__`` and one ``__dict__``
-assignment instead of its keyword ``__init__``. That keeps a decode within a small factor of bare
-``msgpack.unpackb`` while still validating every field (goal in issue 2: encode+decode ≤ 1.5× msgpack).
+Bodies are msgpack maps keyed by field name (SPEC.md §5; versioning §4), so a newer minor version can
+add fields (with defaults) that older readers ignore. At registration time we read the class's type
+hints and write flat Python functions with ``exec``: every field's type, limit and range check inlined,
+all values fetched with one ``itemgetter`` call, the common Pose and Image cases inline, and the frozen
+dataclass built as a plain object whose ``__class__`` is then set (a third of the cost of its
+``__init__``). That keeps encode+decode within a small factor of bare msgpack while every field is
+still validated (benchmarks/protocol.py measures the factor).
 
-The decoder validates as it converts, so an accepted message is always a valid one. The encoder runs
-the same type, finiteness, quaternion, image-header, range and choice checks (they are cheap), so a
-sender learns of a bad value at ``encode``; it does not apply size ``Limits``, which are each
-receiver's own configuration.
+The decoder validates as it converts, so an accepted message is always a valid one. There are two
+encoders: the checking one runs every check a receiver runs except the size limits (``encode(...,
+validate=True)``); the lean one, the default, checks only what is cheap (NaN/inf, poses, enumerations,
+ranges) and leaves types to msgpack, falling back to the checking encoder when msgpack refuses a value
+(a numpy scalar is converted there). Both write the same bytes for a valid message.
 
 Supported field types: ``int`` (int64), ``float`` (float64, finite), ``bool``, ``str``, ``bytes``,
 ``Pose``, ``Image``, ``np.ndarray``, ``list[T]``, ``dict[str, T]``, another registered dataclass, and
-``T | None`` of any of these (omitted on the wire when None).
+``T | None`` of any of these (nil on the wire when None).
 """
 
 from __future__ import annotations
@@ -51,7 +53,7 @@ INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 BodyEncoder = Callable[..., dict[str, Any]]
 BodyDecoder = Callable[[Any, Limits, str], Any]
 
-_STRUCTS: dict[type, tuple[BodyEncoder, BodyEncoder, BodyDecoder]] = {}
+_STRUCTS: dict[type, tuple[BodyEncoder, BodyEncoder, BodyDecoder, BodyEncoder]] = {}
 _MISSING = object()
 
 
@@ -579,6 +581,50 @@ class _Gen:
         return self.define("\n".join(el) + "\n", "_enc")
 
 
+    def lean_encoder(self, cls: type) -> BodyEncoder:
+        """The codec's default body encoder: no per-field type checks (msgpack refuses what it cannot
+        represent, and the codec then reruns the checking encoder, which converts numpy scalars or
+        raises the precise FieldError), but NaN/inf, poses (finite, unit quaternion), enumerations
+        and ranges are still checked. Built as one dict display."""
+        infos = [i for i in fields_of(cls) if i.wire]
+        dc_fields = {f.name: f for f in dataclasses.fields(cls)}
+        label = getattr(cls, "TYPE", cls.__name__)
+        el = [f"def _enc(o, blobs, name={label!r}):"]
+        for k, info in enumerate(infos):
+            f = dc_fields[info.name]
+            p = f"name + {'.' + info.name!r}"
+            tp = _unwrap_optional(info.type)
+            check = dict(f.metadata).get("check")
+            if tp in (int, bool, str, bytes):
+                body = []
+            elif tp is float:
+                body = [f"{'        '}if not (_NINF < x < _INF):", f"{'        '}    x = _to_float(x, {p})"]
+            elif tp is Image:
+                body = [
+                    "        if type(x) is _Image and type(x.data) is bytes and x.format == 'jpeg':",
+                    "            _d = x.data",
+                    "            if len(_d) >= _BLOB_MIN:",
+                    "                blobs.append(_d)",
+                    "                _d = _PLACEHOLDER",
+                    "            x = {'fmt': 'jpeg', 'w': x.width, 'h': x.height, 'data': _d}",
+                    "        else:",
+                    f"            x = _image_enc_blob(x, blobs, {p})",
+                ]
+            else:
+                body = self.enc(tp, p, "        ")
+            body += self.checks(info, p, "        ", check)
+            if not body:
+                el.append(f"    f{k} = o.{info.name}")
+                continue
+            el.append(f"    x = o.{info.name}")
+            el.append("    if x is not None:" if info.optional else "    if True:")
+            el += body
+            el.append(f"    f{k} = x")
+        items = ", ".join(f"{info.name!r}: f{k}" for k, info in enumerate(infos))
+        el.append(f"    return {{{items}}}")
+        return self.define("\n".join(el) + "\n", "_enc")
+
+
 def _shadow(cls: type) -> type:
     """A plain class with the same instance layout as ``cls`` (see _Gen.decoder)."""
     return type(f"_{cls.__name__}Builder", (), {"__module__": __name__})
@@ -641,27 +687,29 @@ def image_to_wire_blob(img: Any, blobs: list[bytes], name: str = "image") -> dic
 _SIDE = DEFAULT_LIMITS.max_image_side
 
 
-def _codecs(cls: type) -> tuple[BodyEncoder, BodyEncoder, BodyDecoder]:
-    """(plain encoder, blob encoder, decoder) of a dataclass, generated on first use."""
+def _codecs(cls: type) -> tuple[BodyEncoder, BodyEncoder, BodyDecoder, BodyEncoder]:
+    """(checking encoder, checking blob encoder, decoder, lean blob encoder) of a dataclass, made on
+    first use."""
     got = _STRUCTS.get(cls)
     if got is None:
-        # Register before generating, so a self-referencing dataclass would find its own entry.
-        plain, blob = _Gen(False), _Gen(True)
         dec = _Gen().decoder(cls)
-        got = (plain.encoder(cls), blob.encoder(cls), dec)
+        got = (_Gen(False).encoder(cls), _Gen(True).encoder(cls), dec, _Gen(True).lean_encoder(cls))
         _STRUCTS[cls] = got
     return got
 
 
 def struct_codec(cls: type) -> tuple[BodyEncoder, BodyDecoder]:
-    """The (encode, decode) pair of a dataclass: ``encode(obj) -> dict``, ``decode(wire, limits, name)``."""
-    enc, _, dec = _codecs(cls)
+    """The (encode, decode) pair of a dataclass: ``encode(obj) -> dict``, ``decode(wire, limits, name)``.
+    This encoder runs every check a receiver runs except the size limits."""
+    enc, _, dec, _ = _codecs(cls)
     return enc, dec
 
 
-def wire_encoder(cls: type) -> BodyEncoder:
-    """``encode(obj, blobs) -> dict`` with large byte strings moved into ``blobs`` (see BLOB_PLACEHOLDER)."""
-    return _codecs(cls)[1]
+def wire_encoder(cls: type, checked: bool = False) -> BodyEncoder:
+    """``encode(obj, blobs) -> dict`` with large byte strings moved into ``blobs`` (see BLOB_PLACEHOLDER):
+    the lean one the codec uses by default, or (``checked``) the one that runs every check."""
+    c = _codecs(cls)
+    return c[1] if checked else c[3]
 
 
 def build_codec(cls: type) -> tuple[BodyEncoder, BodyDecoder]:

@@ -327,28 +327,47 @@ def test_limits_are_validated():
 
 # -- encode refuses what decode would refuse --------------------------------------------------------
 def test_encode_refuses_invalid_messages(jpeg):
-    cases = [
+    """By default encode checks what is cheap; validate=True runs every receiver check (SPEC.md §5)."""
+    always = [
         (HeadsetPacket(t_ns=1, head=HEAD, wrist=WRIST, trigger=math.nan), NonFiniteError),
         (HeadsetPacket(t_ns=1, head=Pose((0, 0, 0), (0, 0, 0, 2.0)), wrist=WRIST), QuaternionError),
         (HeadsetPacket(t_ns=1, head=Pose((math.inf, 0, 0)), wrist=WRIST), NonFiniteError),
-        (HeadsetPacket(t_ns=1, head=HEAD, wrist=WRIST, head_image=Image(jpeg(64, 48), 640, 480)), ImageError),
         (HeadsetPacket(t_ns=1, head=HEAD, wrist=WRIST, trigger=2.0), FieldError),
-        (HeadsetPacket(t_ns=True, head=HEAD, wrist=WRIST), FieldError),
-        (HeadsetPacket(t_ns=2**63, head=HEAD, wrist=WRIST), FieldError),
         (HeadsetPacket(t_ns=-(2**63) - 1, head=HEAD, wrist=WRIST), FieldError),
         (HeadsetPacket(t_ns=1, head=None, wrist=WRIST), FieldError),  # type: ignore[arg-type]
-        (HeadsetPacket(t_ns=1, head=HEAD, wrist=WRIST, task=5), FieldError),  # type: ignore[arg-type]
         (RecorderEvent(event="exploded", episode_id="e"), FieldError),
         (Guidance(frame_index=1, frame_t_ns=1, wrist_novelty=-1.0), FieldError),
         (TaskList(tasks="ab"), FieldError),  # type: ignore[arg-type]
+        (EdgeFrame(index=1, t_ns=1, gripper_width_m=np.float32(np.nan)), NonFiniteError),  # type: ignore[arg-type]
     ]
-    for m, err in cases:
+    strict = [  # sent as they are by default, refused by every receiver; caught at encode with validate=True
+        (HeadsetPacket(t_ns=1, head=HEAD, wrist=WRIST, head_image=Image(jpeg(64, 48), 640, 480)), ImageError),
+        (HeadsetPacket(t_ns=True, head=HEAD, wrist=WRIST), FieldError),
+        (HeadsetPacket(t_ns=2**63, head=HEAD, wrist=WRIST), FieldError),
+        (HeadsetPacket(t_ns=1, head=HEAD, wrist=WRIST, task=5), FieldError),  # type: ignore[arg-type]
+    ]
+    for m, err in always:
+        for validate in (False, True):
+            with pytest.raises(err):
+                encode(m, validate=validate)
+    for m, err in strict:
         with pytest.raises(err):
-            encode(m)
+            encode(m, validate=True)
+        with pytest.raises(ProtocolError):
+            decode(encode(m))  # the receiver refuses what the lean encoder let through
+        with pytest.raises(err):
+            Encoder("s", "c", validate=True).encode(m)
     with pytest.raises(TypeError):
         encode({"type": "Heartbeat"})
     with pytest.raises(FieldError):
         encode(Heartbeat(role="x"), seq=-1)
+
+
+def test_lean_and_checking_encoders_write_the_same_bytes(messages):
+    for m in messages:
+        for key in (None, KEY):
+            assert encode(m, key, sender="s", seq=3, t_ns=4) == encode(m, key, sender="s", seq=3, t_ns=4,
+                                                                      validate=True)
 
 
 # -- HMAC -------------------------------------------------------------------------------------------
