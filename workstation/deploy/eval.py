@@ -360,6 +360,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--store", help="record every rollout into this store")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1: batch-1 inference on a shared CPU is fastest so)")
     p.set_defaults(func=cmd_eval)
 
 
@@ -376,6 +378,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if names and len(names) != len(args.ckpt):
         print("eval: give one --name per --ckpt", file=sys.stderr)
         return 2
+    if args.threads > 0:
+        import torch
+
+        torch.set_num_threads(args.threads)
     results = []
     for j, spec in enumerate(args.ckpt):
         cfg = EvalConfig(task=args.task, trials=args.trials, seed=args.seed, time_limit_s=args.time_limit,

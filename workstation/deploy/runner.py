@@ -88,6 +88,7 @@ class RunnerConfig:
     rig: str = "robot"
     duration_s: float = 0.0  # stop after this long (0: until stopped)
     device: str = "cpu"
+    threads: int = 1  # torch threads for inference on the CPU (0: torch's default)
     seed: int = 0
     on_exit: str = "stop"  # what to send when the runner stops: stop | hold | none
     inference_latency_s: float = 0.0  # lockstep only: simulated time a policy call takes
@@ -565,6 +566,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     if robot != "sim" and key is None:
         print(f"deploy: a real robot ({robot}) needs the bridge's key (key_file)", file=sys.stderr)
         return 2
+    if cfg.threads > 0 and args.ckpt != "oracle":
+        import torch
+
+        torch.set_num_threads(cfg.threads)
     world_fn = None
     try:
         if args.ckpt == "oracle":
