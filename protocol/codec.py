@@ -300,6 +300,11 @@ def decode_envelope(
     With ``key``, the message must carry a valid tag (checked before parsing). Without one, a tag that
     is present is checked for form only and ``authenticated`` is False.
     """
+    return _decode(data, key, limits, True)  # type: ignore[no-any-return]
+
+
+def _decode(data: bytes | bytearray | memoryview, key: bytes | str | None, limits: Limits, full: bool) -> Any:
+    """The message, or (``full``) its Envelope: one function so that ``decode`` skips building the Envelope."""
     if type(data) is not bytes:
         if not isinstance(data, bytearray | memoryview):
             raise TypeError(f"decode needs bytes, got {type(data).__name__}")
@@ -354,6 +359,8 @@ def decode_envelope(
     elif authenticated:  # the trailing bytes looked like a tag but the envelope has none
         raise AuthError("envelope: missing HMAC tag but a key is configured")
     msg = cls._from_body(body, limits, tname)  # type: ignore[attr-defined]
+    if not full:
+        return msg
     out: Any = _new(_EnvelopeBuilder)
     out.msg = msg
     out.sender = src
@@ -372,7 +379,7 @@ def decode(
     data: bytes | bytearray | memoryview, key: bytes | str | None = None, limits: Limits = DEFAULT_LIMITS
 ) -> Any:
     """Decode one message (the body only). See ``decode_envelope`` for sender, sequence and time."""
-    return decode_envelope(data, key, limits).msg
+    return _decode(data, key, limits, False)
 
 
 _last_epoch = 0

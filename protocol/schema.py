@@ -599,6 +599,22 @@ class _Gen:
                 body = []
             elif tp is float:
                 body = [f"{'        '}if not (_NINF < x < _INF):", f"{'        '}    x = _to_float(x, {p})"]
+            elif tp is Pose:
+                # No per-number type checks: a non-number makes the sum raise TypeError (the codec then
+                # reruns the checking encoder), and msgpack refuses numpy scalars the same way.
+                body = [
+                    "        _v = None",
+                    "        if type(x) is _Pose:",
+                    "            _a = x.position",
+                    "            _b = x.orientation",
+                    "            if type(_a) is tuple and type(_b) is tuple and len(_a) == 3 and len(_b) == 4:",
+                    "                _v = _a + _b",
+                    "                _a, _b, _c, _d, _e, _f, _g = _v",
+                    "                if not (_NINF < _a + _b + _c + _d + _e + _f + _g < _INF",
+                    "                        and _Q_LO <= _d * _d + _e * _e + _f * _f + _g * _g <= _Q_HI):",
+                    "                    _v = None",
+                    f"        x = _pose_enc(x, {p}) if _v is None else _v",
+                ]
             elif tp is Image:
                 body = [
                     "        if type(x) is _Image and type(x.data) is bytes and x.format == 'jpeg':",
