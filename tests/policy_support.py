@@ -20,7 +20,7 @@ def tiny_cfg(steps: int = 20, image: int = 16, **train) -> PolicyConfig:
     t.update(train)
     return PolicyConfig(
         data=DataConfig(image_size=image, augment=False, num_workers=0),
-        model=ModelConfig(conv_channels=(8, 16), keypoints=16, feature_dim=32, hidden=64, blocks=2,
+        model=ModelConfig(conv_channels=(8, 16), conv_refine=True, keypoints=16, feature_dim=32, hidden=64, blocks=2,
                           state_hidden=32, task_dim=8, time_dim=32, gate_hidden=32),
         train=TrainConfig(**t))
 
@@ -75,3 +75,29 @@ def random_poses(rng: np.random.Generator, n: int) -> np.ndarray:
     q = rng.normal(size=(n, 4))
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     return np.concatenate([rng.normal(scale=0.5, size=(n, 3)), q], axis=-1)
+
+
+class HoldStill:
+    """An external base policy (the ``BasePolicy`` protocol, no nn.Module): keep the wrist where it is and
+    the gripper as it is. Stands in for a LeRobot / openpi policy in the tests."""
+
+    chunk = 16
+    action_dim = 10
+
+    def __init__(self, chunk: int = 16):
+        self.chunk = chunk
+        self.calls = 0
+
+    def predict_chunk(self, batch: dict, generator=None) -> torch.Tensor:
+        self.calls += 1
+        w = batch["gripper"][:, -1]
+        b = w.shape[0]
+        out = torch.zeros(b, self.chunk, 10, device=w.device)
+        out[..., 3] = 1.0  # rotation identity: first column (1,0,0), second (0,1,0)
+        out[..., 7] = 1.0
+        out[..., 9] = w[:, None]
+        return out
+
+
+def make_hold_still(chunk: int = 16) -> HoldStill:
+    return HoldStill(chunk)

@@ -206,3 +206,15 @@ def test_episode_frames_handles_absent_poses():
     assert 5 not in ep.frames(DataConfig()) and not ep.pose_ok[5]
     f = ep.features(np.array([0]), DataConfig())
     assert not f["action_mask"][0, 4] and np.isfinite(f["actions"]).all()
+
+
+def test_simulated_world_episodes_train(tmp_path):
+    src = open_source("sim:pick_cube?episodes=2&size=32&seed=3")
+    infos = src.episodes()
+    assert len(infos) == 2 and all(i.length > 20 and i.fps == 20.0 for i in infos)
+    a = src.arrays(infos[0].id)
+    assert np.isfinite(a.wrist_pose).all() and np.all(np.diff(a.t_ns) > 0)
+    assert src.image(infos[0].id, "head", 5).shape == (32, 32, 3)
+    with one_thread():
+        r = train("direct", src, tmp_path / "run", tiny_cfg(steps=2, batch_size=8, image=32), progress=False)
+    assert r["step"] == 2 and np.isfinite(r["loss"])

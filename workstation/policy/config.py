@@ -42,7 +42,8 @@ class DataConfig:
 class ModelConfig:
     encoder: Literal["conv", "dinov2", "clip"] = "conv"
     encoder_path: str | None = None  # local folder / hub id for the frozen pretrained encoders
-    conv_channels: tuple[int, ...] = (32, 64, 128)
+    conv_channels: tuple[int, ...] = (32, 64, 128, 128)  # one stride-2 stage each
+    conv_refine: bool = False  # an extra 3x3 conv at the last stage
     keypoints: int = 32  # spatial-softmax keypoints of the conv encoder
     feature_dim: int = 128  # per-view image feature
     state_hidden: int = 128

@@ -61,15 +61,17 @@ class SpatialSoftmax(nn.Module):
 
 
 class ConvEncoder(nn.Module):
-    def __init__(self, channels: Sequence[int] = (32, 64, 128), keypoints: int = 32, out_dim: int = 128):
+    def __init__(self, channels: Sequence[int] = (32, 64, 128, 128), keypoints: int = 32, out_dim: int = 128,
+                 refine: bool = False):
         super().__init__()
         layers: list[nn.Module] = []
         c_in = 3
-        for i, c in enumerate(channels):
+        for i, c in enumerate(channels):  # every stage halves the resolution: 224 -> 14, 96 -> 6 with four
             k = 5 if i == 0 else 3
             layers += [nn.Conv2d(c_in, c, k, stride=2, padding=k // 2), nn.GroupNorm(_groups(c), c), nn.SiLU()]
             c_in = c
-        layers += [nn.Conv2d(c_in, c_in, 3, padding=1), nn.GroupNorm(_groups(c_in), c_in), nn.SiLU()]
+        if refine:  # one more 3x3 conv at the last resolution (more capacity, at full cost of that stage)
+            layers += [nn.Conv2d(c_in, c_in, 3, padding=1), nn.GroupNorm(_groups(c_in), c_in), nn.SiLU()]
         self.net = nn.Sequential(*layers)
         self.pool = SpatialSoftmax(c_in, keypoints)
         self.out = nn.Linear(3 * keypoints, out_dim)
@@ -82,39 +84,39 @@ class ConvEncoder(nn.Module):
 
 
 class PretrainedImageEncoder(nn.Module):
-    """A frozen DINOv2 / CLIP image encoder from the guidance package, plus a trainable projection."""
+    """A frozen DINOv2 / CLIP image encoder from the guidance package, plus a trainable projection.
+
+    The guidance encoder (``create_encoder(EncoderSpec(kind, model=path))``) takes RGB uint8 images and
+    returns L2-normalised features; it does its own preprocessing (the model's processor). It is not a
+    submodule: its weights are not trained and not saved in the policy checkpoint, which records the
+    path instead (the same folder must be present where the policy is loaded).
+    """
 
     def __init__(self, kind: str, path: str | None, out_dim: int):
         super().__init__()
         try:
             mod = importlib.import_module("egoguide.workstation.guidance.encoders")
+            spec_mod = importlib.import_module("egoguide.workstation.guidance.config")
         except ImportError as e:
             raise RuntimeError(
                 f"encoder={kind!r} uses the frozen encoders of egoguide.workstation.guidance.encoders, "
-                f"which cannot be imported here ({e}); use encoder='conv' or install the guidance "
-                f"package") from e
-        make = getattr(mod, "make_encoder", None) or getattr(mod, "load_encoder", None)
-        if make is None:
-            raise RuntimeError("egoguide.workstation.guidance.encoders has no make_encoder/load_encoder")
+                f"which cannot be imported here ({e}); use encoder='conv'") from e
         if not path:
             raise ValueError(f"encoder={kind!r} needs --encoder-path (a local model folder or hub id)")
-        self.backbone = make(kind, path)  # frozen: features are computed under no_grad
-        dim = int(getattr(self.backbone, "dim", 0) or getattr(self.backbone, "feature_dim", 0))
-        if dim <= 0:
-            raise RuntimeError("the guidance encoder does not report its feature dimension (dim)")
-        self.proj = nn.Linear(dim, out_dim)
+        enc = mod.create_encoder(spec_mod.EncoderSpec(kind, model=str(path)))
+        object.__setattr__(self, "backbone", enc)  # not a submodule: frozen, not in the state dict
+        self.proj = nn.Linear(int(enc.dim), out_dim)
         self.out_dim = out_dim
 
     def forward(self, img_u8: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            imgs = img_u8.permute(0, 2, 3, 1).cpu().numpy()
-            feats = torch.as_tensor(self.backbone.encode(imgs), dtype=torch.float32, device=img_u8.device)
+        imgs = list(img_u8.permute(0, 2, 3, 1).cpu().numpy())
+        feats = torch.as_tensor(self.backbone.encode(imgs), dtype=torch.float32, device=img_u8.device)
         return self.proj(feats)
 
 
 def make_image_encoder(cfg) -> nn.Module:
     if cfg.encoder == "conv":
-        return ConvEncoder(cfg.conv_channels, cfg.keypoints, cfg.feature_dim)
+        return ConvEncoder(cfg.conv_channels, cfg.keypoints, cfg.feature_dim, cfg.conv_refine)
     if cfg.encoder in ("dinov2", "clip"):
         return PretrainedImageEncoder(cfg.encoder, cfg.encoder_path, cfg.feature_dim)
     raise ValueError(f"unknown image encoder {cfg.encoder!r} (conv, dinov2, clip)")

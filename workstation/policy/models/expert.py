@@ -85,6 +85,23 @@ class FlowExpert(nn.Module):
             films.append((scale + 1.0, shift))
         return c, films, self.skip(time_emb)
 
+    def step_contexts(self, cond: torch.Tensor, time_emb: torch.Tensor) -> list[tuple[torch.Tensor, list, torch.Tensor]]:
+        """``context`` for S sampler steps at once: cond (E,B,C), time_emb (S,D) -> S contexts. One batched
+        matmul per layer replaces S small ones, which is most of the sampler's cost at batch 1."""
+        e, b = cond.shape[0], cond.shape[1]
+        s = time_emb.shape[0]
+        temb = time_emb[None].expand(e, s, -1)
+        tpart = self.time2(F.silu(self.time1(temb)))  # (E,S,H)
+        c = (self.cond(cond)[:, None] + tpart[:, :, None]).reshape(e, s * b, -1)  # (E,S·B,H)
+        h = F.silu(c)
+        films = []
+        for f in self.film:
+            scale, shift = f(h).chunk(2, dim=-1)
+            films.append(((scale + 1.0).reshape(e, s, b, -1), shift.reshape(e, s, b, -1)))
+        gain = self.skip(temb)  # (E,S,D)
+        c = c.reshape(e, s, b, -1)
+        return [(c[:, i], [(sc[:, i], sh[:, i]) for sc, sh in films], gain[:, i, None]) for i in range(s)]
+
     def velocity(self, x: torch.Tensor, c: torch.Tensor, films: list, gain: torch.Tensor) -> torch.Tensor:
         h = self.inp(x) + c
         for (scale, shift), fc1, fc2 in zip(films, self.fc1, self.fc2, strict=True):

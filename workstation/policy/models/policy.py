@@ -158,8 +158,7 @@ def euler_sample(policies: Sequence[FlowPolicy], conds: Sequence[torch.Tensor], 
     temb = policies[0].time_features(ts)  # (steps, time_dim): identical time features for all members
     x = noise.reshape(e, b, -1).clone()
     dt = -1.0 / steps
-    for i in range(steps):
-        c, films, gain = ex.context(cond, temb[i].expand(e, b, -1))
+    for c, films, gain in ex.step_contexts(cond, temb):
         x.add_(ex.velocity(x, c, films, gain), alpha=dt)
     return x.reshape(noise.shape)
 

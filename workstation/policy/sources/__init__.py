@@ -4,6 +4,8 @@
 
 - ``synthetic:NAME?episodes=N&length=L&size=S&seed=X``: procedurally rendered episodes built for tests
   and benchmarks (see ``synthetic.py``); nothing on disk;
+- ``sim:TASK?episodes=N&size=S``: demonstrations collected in the simulated world (``egoguide.hw.sim``),
+  in memory (see ``sim.py``);
 - a folder that holds a LeRobotDataset v3.0 (``meta/info.json``): our export, read with pyarrow + PyAV;
 - a folder that holds the native episode store (``egoguide.workstation.store``).
 
@@ -68,6 +70,10 @@ def open_source(spec: str | Path) -> EpisodeSource:
         from .synthetic import SyntheticSource
 
         return SyntheticSource.from_spec(s)
+    if s.startswith("sim:"):
+        from .sim import SimSource
+
+        return SimSource.from_spec(s)
     path, _, query = s.partition("?")
     root = Path(path).expanduser()
     if not root.exists():
