@@ -55,6 +55,7 @@ from .types import Pose
 
 TEST_KEY = bytes(range(32))  # the key of the golden vectors (SPEC.md §3.2)
 MAX_LEN = 16384  # largest input the engines generate
+STARTUP_S = 1.5  # a target process's start-up before it fuzzes (imports, instrumentation)
 TRACE_EVERY = 32  # tracemalloc slows a decode ~20x, so the exact allocation check runs on every 32nd input
 
 
@@ -624,6 +625,7 @@ class _Run:
     deadline: float
     started: float
     log: Path
+    seconds: float = 0.0
     result: str = ""
     rc: int | None = None
     findings: list[Path] = field(default_factory=list)
@@ -698,15 +700,22 @@ def cmd_fuzz(args: argparse.Namespace) -> int:
         return 2
     jobs = max(1, args.jobs)
     rounds = -(-len(runnable) // jobs)
-    per = max(1.0, args.seconds / rounds)
+    per = max(1.0, args.seconds / rounds - STARTUP_S)
     seed = args.seed or int.from_bytes(os.urandom(4), "little")
-    print(f"fuzzing {len(runnable)} target(s) with {engine}, {per:.1f} s each, {jobs} at a time, seed {seed}",
-          flush=True)
+    print(f"fuzzing {len(runnable)} target(s) with {engine} in {args.seconds:.0f} s (about {per:.1f} s each, "
+          f"{jobs} at a time), seed {seed}", flush=True)
     work = tempfile.mkdtemp(prefix="egoguide-fuzz-")
+    t0 = time.monotonic()
     try:
-        results = _run_all(runnable, engine, per, jobs, Path(work), args, seed)
+        results = _run_all(runnable, engine, args.seconds, jobs, Path(work), args, seed)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    wall = time.monotonic() - t0
+    note = ""
+    if wall > args.seconds * 1.2 + 5:
+        note = (f" (over the {args.seconds:.0f} s asked: every target fuzzes at least 1 s and its process "
+                f"takes a while to start on this machine; --jobs or --target shortens it)")
+    print(f"wall time {wall:.1f} s{note}")
     return _report(results, Path(args.artifacts))
 
 
@@ -724,18 +733,25 @@ def _start(t: Target, engine: str, seconds: float, work: Path, args: argparse.Na
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     now = time.monotonic()
     # Start-up (imports, instrumentation) comes on top; past this the child is hung and gets killed.
-    return _Run(t, proc, corpus, artifacts, now + seconds + 60 + 2 * args.timeout, now, log)
+    return _Run(t, proc, corpus, artifacts, now + seconds + 60 + 2 * args.timeout, now, log, seconds)
 
 
-def _run_all(ts: list[Target], engine: str, per: float, jobs: int, work: Path, args: argparse.Namespace,
+def _run_all(ts: list[Target], engine: str, total: float, jobs: int, work: Path, args: argparse.Namespace,
              seed: int) -> list[_Run]:
+    """Run the targets ``jobs`` at a time within ``total`` seconds of wall time: each target's fuzzing
+    time is what is left, shared among the targets not started yet, less the start-up time the
+    finished ones actually took (the machine may be slower than STARTUP_S assumes)."""
     pending = list(ts)
     running: list[_Run] = []
     done: list[_Run] = []
+    end = time.monotonic() + total
+    startup = STARTUP_S
     while pending or running:
         while pending and len(running) < jobs:
+            rounds_left = -(-len(pending) // jobs)
+            per = max(1.0, (end - time.monotonic()) / rounds_left - startup)
             running.append(_start(pending.pop(0), engine, per, work, args, seed))
-        time.sleep(0.1)
+        time.sleep(0.05)
         for r in list(running):
             rc = r.proc.poll()
             if rc is None and time.monotonic() > r.deadline:
@@ -746,6 +762,7 @@ def _run_all(ts: list[Target], engine: str, per: float, jobs: int, work: Path, a
                 continue
             running.remove(r)
             r.rc = rc
+            startup = max(startup, time.monotonic() - r.started - r.seconds)
             r.findings = sorted(p for p in r.artifacts.iterdir() if p.is_file())
             _summarise(r)
             done.append(r)
