@@ -4,13 +4,12 @@ robot base frame) on synthetic poses with a known transform plus noise, through 
 from __future__ import annotations
 
 import csv
-import math
 
 import numpy as np
 import pytest
 
 from egoguide.cli.main import main
-from egoguide.hw.calibration.boards import BoardSpec, BoardView
+from egoguide.hw.calibration.boards import BoardSpec
 from egoguide.hw.calibration.extrinsics import (
     HAND_EYE_METHODS,
     TransformFile,
@@ -20,15 +19,21 @@ from egoguide.hw.calibration.extrinsics import (
     rotation_spread_deg,
     save_transform,
 )
-from egoguide.hw.calibration.pose import board_pose, inv, make_T, pose_diff, so3_exp
-from egoguide.hw.calibration.synthetic import BoardRenderer, rotation
+from egoguide.hw.calibration.pose import board_pose, inv, make_T, pose_diff
+from egoguide.hw.calibration.synthetic import (
+    BoardRenderer,
+    board_poses_in_view,
+    corner_view,
+    noisy_pose,
+    rotation,
+    views_of_still_board,
+)
 from egoguide.hw.camera_model import (
     CalibrationError,
     CameraCalibration,
     FisheyeCamera,
     PinholeCamera,
     load_calibration,
-    look_at,
     save_calibration,
 )
 from egoguide.hw.geometry import matrix_to_quat
@@ -44,48 +49,18 @@ T_BASE_CAM = make_T(rotation([1.0, 0.2, 0.1], 2.3), np.array([0.8, 0.3, 0.6]))
 T_TOOL_BOARD = make_T(rotation([0, 1, 0], 0.3), np.array([0.0, 0.05, 0.08]))
 
 
-def _noisy(T, g, mm, deg):
-    return make_T(so3_exp(g.normal(0, math.radians(deg), 3)) @ T[:3, :3], T[:3, 3] + g.normal(0, mm / 1000, 3))
-
-
-def _view(cam, board, T_cam_board, g, px):
-    obj = board.object_points()
-    uv, ok = cam.project(obj @ T_cam_board[:3, :3].T + T_cam_board[:3, 3])
-    ok &= cam.in_image(uv)
-    return BoardView(np.nonzero(ok)[0], uv[ok] + g.normal(0, px, (int(ok.sum()), 2)), obj[ok])
-
-
 def _wrist_poses(board, g, n):
-    """Camera poses looking at the still board from different sides, rolled about the view axis."""
-    Rb, tb = T_WORLD_BOARD[:3, :3], T_WORLD_BOARD[:3, 3]
-    centre = Rb @ board.centre + tb
-    out = []
-    for _ in range(n):
-        off = Rb @ np.array([g.uniform(-0.13, 0.13), g.uniform(-0.11, 0.11), -g.uniform(0.2, 0.28)])
-        T = look_at(centre + off, centre + g.normal(0, 0.02, 3), up=Rb @ np.array([0, -1.0, 0]))
-        T[:3, :3] = T[:3, :3] @ rotation([0, 0, 1], g.uniform(-0.9, 0.9))
-        out.append(T)  # T_world_camera
-    return out
-
-
-def _ego_board_poses(board, g, n):
-    out = []
-    for _ in range(n):
-        p = np.array([g.uniform(-0.12, 0.12), g.uniform(-0.08, 0.08), g.uniform(0.5, 0.8)])
-        R = look_at(np.zeros(3), p, up=(0, -1.0, 0))[:3, :3]
-        R = rotation(g.normal(size=3), math.radians(g.uniform(10, 35))) @ R
-        out.append(make_T(R, p - R @ board.centre))  # T_camera_board
-    return out
+    return views_of_still_board(T_WORLD_BOARD, board, n, g)
 
 
 def test_hand_eye_recovers_the_controller_to_camera_transform_with_noisy_poses(rng):
     board = BoardSpec.parse("charuco:7x5:30:22")
     A, C, V = [], [], []
     for T_wc in _wrist_poses(board, rng, 15):
-        v = _view(WRIST, board, inv(T_wc) @ T_WORLD_BOARD, rng, 0.2)  # 0.2 px corner noise
+        v = corner_view(WRIST, board, inv(T_wc) @ T_WORLD_BOARD, rng, 0.2)  # 0.2 px corner noise
         V.append(v)
         C.append(board_pose(WRIST, v).T_cam_board)
-        A.append(_noisy(T_wc @ inv(X_CTRL_CAM), rng, 0.5, 0.05))  # Quest-like tracking noise
+        A.append(noisy_pose(T_wc @ inv(X_CTRL_CAM), rng, 0.5, 0.05))  # Quest-like tracking noise
     res = hand_eye(A, C, camera=WRIST, views=V, sigma_t_m=0.5e-3, sigma_r_deg=0.05, sigma_px=0.2)
     mm, deg = pose_diff(res.X, X_CTRL_CAM)
     assert mm * 1000 < TOL_MM and deg < TOL_DEG, (mm * 1000, deg, res.table())
@@ -104,11 +79,11 @@ def test_hand_eye_recovers_the_controller_to_camera_transform_with_noisy_poses(r
 def test_robot_world_recovers_the_ego_camera_in_the_base_frame(rng):
     board = BoardSpec.parse("charuco:6x4:60:45")
     A, C, V = [], [], []
-    for T_cb in _ego_board_poses(board, rng, 12):
-        v = _view(EGO, board, T_cb, rng, 0.2)
+    for T_cb in board_poses_in_view(board, 12, rng):
+        v = corner_view(EGO, board, T_cb, rng, 0.2)
         V.append(v)
         C.append(board_pose(EGO, v).T_cam_board)
-        A.append(_noisy(T_BASE_CAM @ T_cb @ inv(T_TOOL_BOARD), rng, 0.05, 0.005))  # arm repeatability
+        A.append(noisy_pose(T_BASE_CAM @ T_cb @ inv(T_TOOL_BOARD), rng, 0.05, 0.005))  # arm repeatability
     res = robot_world(A, C, camera=EGO, views=V)
     mm, deg = pose_diff(res.Z, T_BASE_CAM)
     assert mm * 1000 < TOL_MM and deg < TOL_DEG, (mm * 1000, deg, res.table())
@@ -162,7 +137,7 @@ def test_cli_handeye_on_rendered_views_writes_the_controller_to_tool_transform(t
     images, poses = [], []
     for T_wc in _wrist_poses(board, rng, 14):
         images.append(r.render(inv(T_wc) @ T_WORLD_BOARD, rng))
-        poses.append(_noisy(T_wc @ inv(X_CTRL_CAM), rng, 0.5, 0.05))
+        poses.append(noisy_pose(T_wc @ inv(X_CTRL_CAM), rng, 0.5, 0.05))
     _write_folder(tmp_path / "rec", images, poses)
     save_calibration(tmp_path / "wrist.json", CameraCalibration(WRIST, name="wrist"))
     cam_to_tool = make_T(np.eye(3), np.array([0.0, 0.03, 0.16]))
@@ -182,9 +157,9 @@ def test_cli_ego_camera_writes_the_camera_pose_in_the_base_frame(tmp_path, rng, 
     board = BoardSpec.parse("charuco:6x4:60:45")
     r = BoardRenderer(EGO, board, supersample=2)
     images, poses = [], []
-    for T_cb in _ego_board_poses(board, rng, 12):
+    for T_cb in board_poses_in_view(board, 12, rng):
         images.append(r.render(T_cb, rng))
-        poses.append(_noisy(T_BASE_CAM @ T_cb @ inv(T_TOOL_BOARD), rng, 0.05, 0.005))
+        poses.append(noisy_pose(T_BASE_CAM @ T_cb @ inv(T_TOOL_BOARD), rng, 0.05, 0.005))
     _write_folder(tmp_path / "rec", images, poses)
     save_calibration(tmp_path / "ego.json", CameraCalibration(EGO, name="ego"))
     out = tmp_path / "ego_extrinsics.json"

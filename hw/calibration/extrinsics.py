@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from .pose import inv, make_T, mean_pose, perturb, rot_angle, so3_log
+from .pose import inv, make_T, mean_pose, one_blas_thread, perturb, rot_angle, so3_log
 
 TRANSFORM_FORMAT = "egoguide-transform"
 TRANSFORM_VERSION = 1
@@ -242,8 +242,9 @@ def _with_images(kind: str, res: AXZBResult, cands: list[Any], A: np.ndarray, B:
         if m.ok and m.method in sols:
             m.rms_px = reprojection_rms(kind, camera, A, views, *sols[m.method])
     start = min((m for m in res.methods if m.ok and m.rms_px is not None), key=lambda m: m.rms_px)
-    X, Z, px, _D = bundle_adjust(kind, camera, A, views, *sols[start.method], sigma_px=sigma_px,
-                                 sigma_t_m=sigma_t_m, sigma_r_deg=sigma_r_deg)
+    with one_blas_thread():
+        X, Z, px, _D = bundle_adjust(kind, camera, A, views, *sols[start.method], sigma_px=sigma_px,
+                                     sigma_t_m=sigma_t_m, sigma_r_deg=sigma_r_deg)
     t, r, per = _summary(A, B, X, Z)
     name = f"bundle adjustment (from {start.method.replace('refined (from ', '').rstrip(')')})"
     res.methods.append(MethodScore(name, t, r, t / (sigma_t_m * 1000) + r / sigma_r_deg, rms_px=px))
@@ -284,7 +285,8 @@ def _choose(A, B, candidates: list[tuple[str, np.ndarray | None, np.ndarray | No
     if best is None:
         raise ExtrinsicsError("every solver failed: " + "; ".join(f"{m.method}: {m.error}" for m in scores))
     if refine:
-        X, Z = refine_axzb(A, B, best[2], best[3], sigma_t_m, sigma_r_deg)
+        with one_blas_thread():
+            X, Z = refine_axzb(A, B, best[2], best[3], sigma_t_m, sigma_r_deg)
         t, r, _ = _summary(A, B, X, Z)
         s = t / (sigma_t_m * 1000) + r / sigma_r_deg
         name = f"refined (from {best[1]})"

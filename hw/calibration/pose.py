@@ -8,8 +8,10 @@ model, so fisheye corners far from the axis are weighted as the detector measure
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -19,6 +21,24 @@ from .boards import BoardView
 
 class PoseError(ValueError):
     """No pose could be estimated from a view."""
+
+
+_POOLS: Any = None
+
+
+def one_blas_thread() -> Any:
+    """The small dense products of these solvers (Jacobians of a few hundred rows) on one BLAS thread:
+    a multi-threaded BLAS gains nothing on them and, on busy cores, its spinning workers make them
+    several times slower. Uses threadpoolctl where installed (the workstation extra), else nothing."""
+    global _POOLS
+    if _POOLS is None:
+        try:
+            from threadpoolctl import ThreadpoolController
+
+            _POOLS = ThreadpoolController()
+        except Exception:  # noqa: BLE001 - optional
+            _POOLS = False
+    return _POOLS.limit(limits=1, user_api="blas") if _POOLS else contextlib.nullcontext()
 
 
 # -- SO(3) / SE(3) --------------------------------------------------------------------------------
@@ -127,7 +147,8 @@ def board_pose(camera: CameraModel, view: BoardView, iterations: int = 15) -> Bo
     T = rvec_tvec_to_T(rvec, tvec)
     if (obj @ T[:3, :3].T + T[:3, 3])[:, 2].min() <= 0:
         raise PoseError("PnP put the board behind the camera")
-    T = refine_pose(camera, T, obj, uv, iterations)
+    with one_blas_thread():
+        T = refine_pose(camera, T, obj, uv, iterations)
     proj, valid = reprojection(camera, T, obj)
     if not valid.all():
         raise PoseError("the refined pose puts corners outside the camera model")

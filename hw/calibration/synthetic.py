@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera_model import CameraModel, look_at
-from .boards import BoardSpec
+from .boards import BoardSpec, BoardView
 
 
 @dataclass
@@ -158,3 +158,52 @@ def rig_motion(duration_s: float, rate_hz: float, seed: int = 0, amplitude_deg: 
         p = 0.02 * np.sin(2 * math.pi * np.array([0.3, 0.23, 0.37]) * ti)
         poses[i] = pose_from(R, p)
     return t, poses
+
+
+# -- extrinsics scenes ------------------------------------------------------------------------------
+def views_of_still_board(T_world_board: np.ndarray, board: BoardSpec, n: int, rng: np.random.Generator,
+                         depth: tuple[float, float] = (0.20, 0.28), lateral: tuple[float, float] = (0.13, 0.11),
+                         roll: float = 0.9) -> list[np.ndarray]:
+    """Camera poses T_world_cam looking at a board lying still, from different sides and rolled about
+    the line of sight (what a hand-eye recording with a wrist camera looks like)."""
+    Rb, tb = T_world_board[:3, :3], T_world_board[:3, 3]
+    centre = Rb @ board.centre + tb
+    out = []
+    for _ in range(n):
+        off = Rb @ np.array([rng.uniform(-lateral[0], lateral[0]), rng.uniform(-lateral[1], lateral[1]),
+                             -rng.uniform(*depth)])
+        T = look_at(centre + off, centre + rng.normal(0, 0.02, 3), up=Rb @ np.array([0, -1.0, 0]))
+        T[:3, :3] = T[:3, :3] @ rotation([0, 0, 1], rng.uniform(-roll, roll))
+        out.append(T)
+    return out
+
+
+def board_poses_in_view(board: BoardSpec, n: int, rng: np.random.Generator,
+                        depth: tuple[float, float] = (0.5, 0.8), lateral: tuple[float, float] = (0.12, 0.08),
+                        tilt_deg: tuple[float, float] = (10.0, 35.0)) -> list[np.ndarray]:
+    """Board poses T_cam_board in front of a fixed camera, tilted towards it by varied amounts (a
+    board held by a robot for the egocentric camera's extrinsics)."""
+    out = []
+    for _ in range(n):
+        p = np.array([rng.uniform(-lateral[0], lateral[0]), rng.uniform(-lateral[1], lateral[1]), rng.uniform(*depth)])
+        R = look_at(np.zeros(3), p, up=(0, -1.0, 0))[:3, :3]
+        R = rotation(rng.normal(size=3), math.radians(rng.uniform(*tilt_deg))) @ R
+        out.append(pose_from(R, p - R @ board.centre))
+    return out
+
+
+def noisy_pose(T: np.ndarray, rng: np.random.Generator, mm: float, deg: float) -> np.ndarray:
+    """T with Gaussian noise: ``mm`` per axis of translation, ``deg`` per axis of rotation."""
+    from .pose import so3_exp
+
+    return pose_from(so3_exp(rng.normal(0, math.radians(deg), 3)) @ T[:3, :3], T[:3, 3] + rng.normal(0, mm / 1000, 3))
+
+
+def corner_view(camera: CameraModel, board: BoardSpec, T_cam_board: np.ndarray, rng: np.random.Generator,
+                px: float) -> BoardView:
+    """The board's corners as a detector would report them: projected, inside the image, plus
+    Gaussian pixel noise ``px`` per coordinate."""
+    obj = board.object_points()
+    uv, ok = camera.project(obj @ T_cam_board[:3, :3].T + T_cam_board[:3, 3])
+    ok &= camera.in_image(uv)
+    return BoardView(np.nonzero(ok)[0], uv[ok] + rng.normal(0, px, (int(ok.sum()), 2)), obj[ok].copy())
