@@ -235,10 +235,9 @@ def collect(cfg: CollectConfig, progress: Callable[[EpisodeTruth, CollectResult]
         # chosen against everything accepted so far (the live system has the idle time between episodes).
         hooks.append(lambda mem: engine.commit(engine.prepare_episode(mem, rate_hz=0.0), save=False))
         _sync_memory(engine, store, cfg.task)
-    events: list[Any] = []
     rec = Recorder(store, RecorderConfig(session=session, scene=f"sim:{cfg.task}",
                                          operator="scripted demonstrator", guided=cfg.mode == "guided"),
-                   filters, on_event=lambda rig, ev: events.append(ev), on_episode_accepted=hooks,
+                   filters, on_episode_accepted=hooks,
                    background=False, clock_ns=clock_ns, wall=wall)
     starts = GuidedStarts(scorer, budget_s=cfg.budget_s, seconds_per_candidate=cfg.seconds_per_candidate) \
         if scorer is not None else None
@@ -247,7 +246,7 @@ def collect(cfg: CollectConfig, progress: Callable[[EpisodeTruth, CollectResult]
     truth_path = out / "sim" / "episodes.jsonl"
     truth_path.parent.mkdir(exist_ok=True)
     result = CollectResult(out, session, [], 0.0, 0)
-    first = _next_index(truth_path, session)
+    first = _next_index(truth_path)
     try:
         with open(truth_path, "a") as truth_file:
             for i in range(first, first + cfg.episodes):
@@ -255,7 +254,6 @@ def collect(cfg: CollectConfig, progress: Callable[[EpisodeTruth, CollectResult]
                 faulty = bool(rng.random() < cfg.camera_dropouts)
                 k_rec, dropout, eid, ep = 0, None, "", None
                 n_drop = max(1, int(round(DROPOUT_S * cfg.rate_hz)))
-                events.clear()
                 for item in sim.stream(i):
                     if isinstance(item, Episode):
                         ep = item
@@ -278,7 +276,6 @@ def collect(cfg: CollectConfig, progress: Callable[[EpisodeTruth, CollectResult]
                         if engine is not None:  # the start's novelty goes to the catalog, as live
                             s = engine.score_frame(f, session=session)
                             store.catalog.set_novelty(eid, wrist=s.wrist, head=s.head, pose=s.pose)
-                result.frames += frames.index
                 assert ep is not None
                 if dropout is not None and dropout[1] >= k_rec:  # the episode ended inside the dropout
                     dropout[1] = k_rec - 1
@@ -307,7 +304,7 @@ def collect(cfg: CollectConfig, progress: Callable[[EpisodeTruth, CollectResult]
     return result
 
 
-def _next_index(truth: Path, session: str) -> int:
+def _next_index(truth: Path) -> int:
     """Episode numbers continue across runs into the same folder, so a rerun with the same seed does not
     repeat the same demonstrations."""
     if not truth.exists():
