@@ -17,6 +17,11 @@ deployment add theirs the same way):
   by side on the same messages) and the bridge (receive -> setpoint: validation, clipping and the
   wait for the next control cycle), with the per-command processing time in the bridge.
 - ``bridge_loop``: the bridge's own control-loop period at 100 Hz (jitter p99).
+- ``runner_loop``: the policy runner's 10 Hz loop (absolute deadlines) with ``sim://`` cameras and the
+  scripted oracle (``EGOGUIDE_BENCH_CKPT=run/folder`` for a trained policy): period, its error (goal:
+  p99 <= 5 ms), lateness against the deadline, the work per tick.
+- ``policy_to_robot``: policy output -> the bridge's first setpoint to the arm for that command, split
+  into runner (schedule, encode, send), bus and bridge (checks, clipping, waiting for its cycle).
 
 The bridge runs in a thread of this process driving the simulated world's arm, as in the tests; the
 bus is real LCM (memq in-process, or udpm multicast on loopback inside the namespace).
@@ -205,11 +210,132 @@ def fig_bridge_loop(url: str, seconds: float) -> dict[str, Any]:
             "abs_error_ms": summary(list(err)), "overruns": b.counters.overruns}
 
 
+# -- runner figures (the policy runner's own loop against the bridge) -----------------------------------
+class RunnerHarness:
+    """The bridge (sim arm, 100 Hz, keyed) in a thread publishing the world on the sim link, and the
+    policy runner in this thread: ``sim://`` wrist and ego cameras over loopback UDP, the scripted oracle
+    (or ``ckpt``) as the policy, robot states and commands on ``url``. Everything a deployment has except
+    a physical arm and camera."""
+
+    def __init__(self, url: str, ckpt: str = "oracle", size: int = 64) -> None:
+        import socket
+
+        from egoguide.workstation.deploy.clock import RealClock
+        from egoguide.workstation.deploy.runner import PolicyRunner, RunnerConfig, sim_ego_calibration
+        from egoguide.workstation.deploy.sources import StreamFeed
+
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        s.close()
+        shared = lcm.LCM(url) if url.startswith("memq") else None
+        self.bt = LcmTransport(url, lc=shared, key=KEY, sender="robot-bridge", clock="bridge",
+                               subscribe=re.escape(channels.ROBOT_COMMAND))
+        self.rt = LcmTransport(url, lc=shared, key=KEY, sender="policy-runner", clock="bridge",
+                               subscribe=re.escape(channels.ROBOT_STATE))
+        self.robot = SimRobot({"control_hz": 100.0, "cameras": [], "seed": 3})
+        self.bridge = RobotBridge(self.robot, self.bt, BridgeConfig(sim_link=f"127.0.0.1:{port}"), keyed=True)
+        self.bridge.start()
+        self._stop = False
+        self.thread = threading.Thread(target=self.bridge.run, kwargs={"should_stop": lambda: self._stop},
+                                       daemon=True)
+        base = f"sim://127.0.0.1:{port}?width={size}&height={size}&fps=20&wait=5"
+        self.thread.start()
+        self.wrist = StreamFeed(base + "&camera=wrist", "wrist")
+        self.ego = StreamFeed(base + "&camera=ego", "ego")
+        if ckpt == "oracle":
+            from egoguide.workstation.deploy.oracle import OraclePolicy
+
+            policy: Any = OraclePolicy(lambda: self.robot.world, lock=self.robot.lock, max_speed_m_s=0.25)
+        else:
+            import torch
+
+            from egoguide.workstation.policy import load_policy
+
+            torch.set_num_threads(1)
+            policy = load_policy(ckpt)
+        self.runner = PolicyRunner(policy, self.rt, RealClock(), self.wrist, self.ego,
+                                   np.asarray(sim_ego_calibration().T_ref_cam), RunnerConfig(task="pick_cube"))
+        end = time.monotonic() + 5
+        while (self.wrist.latest() is None or self.ego.latest() is None) and time.monotonic() < end:
+            time.sleep(0.02)
+
+    def __enter__(self) -> RunnerHarness:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.runner.finish()
+        self.wrist.close()
+        self.ego.close()
+        self._stop = True
+        self.thread.join(5)
+        self.bridge.close()
+        self.bt.close()
+        self.rt.close()
+
+
+def fig_runner_loop(url: str, seconds: float) -> dict[str, Any]:
+    """The runner's 10 Hz loop: period (wake to wake) and its error, wake lateness against the absolute
+    deadline, and what a tick spends (observation + policy + command)."""
+    with RunnerHarness(url, os.environ.get("EGOGUIDE_BENCH_CKPT", "oracle")) as h:
+        r = h.runner
+        r.run(max_ticks=int(seconds * 10))
+        ticks = list(r.ticks)
+    wake = np.array([t.wake_ns for t in ticks], dtype=np.int64)
+    sched = np.array([t.t_sched_ns for t in ticks], dtype=np.int64)
+    periods = (np.diff(wake) / MS)[2:]  # skip the start-up
+    late = ((wake - sched) / MS)[2:]
+    work = [(t.sent_ns - t.wake_ns) / MS for t in ticks[2:] if t.sent_ns]
+    err = np.abs(periods - PERIOD_S * 1e3)
+    c = r.counters
+    return {"rate_hz": 10.0, "ticks": int(len(ticks)), "policy": os.environ.get("EGOGUIDE_BENCH_CKPT", "oracle"),
+            "period_ms": summary(list(periods)), "period_error_ms": summary(list(err)),
+            "wake_late_ms": summary(list(late)), "tick_work_ms": summary(work),
+            "predict_ms": summary([t.predict_ms for t in ticks if t.inferred]),
+            "goal_p99_error_ms": 5.0, "p99_error_within_goal": bool(pct(err, 99) <= 5.0),
+            "refused": dict(c.refused), "late_ticks": c.late_ticks, "skipped_ticks": c.skipped_ticks}
+
+
+def fig_policy_to_robot(url: str, seconds: float) -> dict[str, Any]:
+    """Policy output -> the bridge's first setpoint to the arm that follows the command carrying it:
+    runner (schedule, encode, HMAC, send), bus (send -> bridge receive) and bridge (checks, clipping, the
+    wait for its next 100 Hz cycle)."""
+    with RunnerHarness(url) as h:
+        b, r = h.bridge, h.runner
+        out: dict[int, int] = {}
+        sent: dict[int, int] = {}
+        received: dict[int, int] = {}
+        first: dict[int, int] = {}
+        r.on_command = lambda cmd, info: (out.__setitem__(cmd.seq, info.out_ns), sent.__setitem__(cmd.seq, info.sent_ns))
+        inner = b.handle
+
+        def handle(rx: Any, now_ns: int | None = None) -> bool:
+            ok = inner(rx, now_ns)
+            if ok:
+                received[rx.msg.seq] = rx.recv_t_ns
+            return ok
+
+        b.handle = handle  # type: ignore[method-assign]
+        b.on_setpoint = lambda now, sp: first.setdefault(b.last_seq, now)
+        r.run(max_ticks=int(seconds * 10))
+        time.sleep(0.05)
+    seqs = [q for q in out if q in first and q in received]
+    runner_ms = [(sent[q] - out[q]) / MS for q in seqs]
+    bus_ms = [(received[q] - sent[q]) / MS for q in seqs]
+    bridge_ms = [(first[q] - received[q]) / MS for q in seqs]
+    total_ms = [(first[q] - out[q]) / MS for q in seqs]
+    return {"commands": len(out), "matched": len(seqs), "control_hz": 100.0,
+            "runner_output_to_send_ms": summary(runner_ms), "bus_send_to_receive_ms": summary(bus_ms),
+            "bridge_receive_to_setpoint_ms": summary(bridge_ms), "policy_output_to_setpoint_ms": summary(total_ms)}
+
+
 # name -> (function(url, n), trials (full, quick), what it reports)
 FIGURES: dict[str, tuple[Callable[[str, Any], dict[str, Any]], tuple[Any, Any]]] = {
     "watchdog": (fig_watchdog, (20, 5)),
     "latency": (fig_latency, (150, 40)),
     "bridge_loop": (fig_bridge_loop, (10.0, 3.0)),
+    "runner_loop": (fig_runner_loop, (60.0, 10.0)),
+    "policy_to_robot": (fig_policy_to_robot, (30.0, 8.0)),
 }
 
 
@@ -254,6 +380,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[deploy] {name} over {tname} ...", file=sys.stderr, flush=True)
             results[name][tname] = fn(url, quick if args.quick else full)
     print(table(results))
+    for tname, r in results.get("runner_loop", {}).items():
+        print(f"runner_loop/{tname}: period error p99 {r['period_error_ms']['p99']:.2f} ms "
+              f"(goal <= {r['goal_p99_error_ms']:.0f} ms: {'met' if r['p99_error_within_goal'] else 'NOT met'})")
     w = results.get("watchdog", {})
     for tname, r in w.items():
         print(f"watchdog/{tname}: stopped within {r['bound_ms']:.0f} ms of the last command in "

@@ -125,6 +125,7 @@ class RunnerCounters:
     fallbacks: int = 0  # chunks whose every target was due: only the last one sent
     refused: Counter[str] = field(default_factory=Counter)  # stale observation by reason
     late_ticks: int = 0  # ticks that woke more than half a period late
+    skipped_ticks: int = 0  # deadlines missed entirely (a stall longer than a period): not made up
     bad_chunks: int = 0  # non-finite policy output
     send_errors: int = 0
 
@@ -192,6 +193,7 @@ class PolicyRunner:
         self.ticks: collections.deque[TickInfo] = collections.deque(maxlen=100_000)
         self.on_command: Callable[[RobotCommand, TickInfo], None] | None = None  # benchmark hook
         self.other_messages = 0
+        from egoguide.workstation.policy import inference  # noqa: F401  (torch loads now, not in tick 0)
 
     # --- the bus --------------------------------------------------------------------------------
     def poll_bus(self, timeout_s: float = 0.0) -> int:
@@ -257,6 +259,14 @@ class PolicyRunner:
         if self.t0_ns is None:
             self.t0_ns = self.clock.now_ns()
         t_sched = self.t0_ns + self.k * self.period_ns
+        behind = self.clock.now_ns() - t_sched
+        if behind > self.period_ns:
+            # A stall (a slow inference, the machine paused us): skip the deadlines already missed
+            # rather than run a burst of ticks on stale timing; the grid keeps its phase.
+            n = behind // self.period_ns
+            self.k += n
+            self.counters.skipped_ticks += n
+            t_sched += n * self.period_ns
         wake = self.clock.wait_until(t_sched, idle=self.poll_bus)
         self.poll_bus(0.0)
         info = TickInfo(self.k, t_sched, wake)
@@ -387,8 +397,8 @@ class PolicyRunner:
             parts.append(f"alpha {a:.2f}")
         if c.refused:
             parts.append("refused: " + ", ".join(f"{k} {v}" for k, v in c.refused.most_common(3)))
-        if c.late_ticks:
-            parts.append(f"late ticks {c.late_ticks}")
+        if c.late_ticks or c.skipped_ticks:
+            parts.append(f"late ticks {c.late_ticks}, skipped {c.skipped_ticks}")
         s = self.tracker.latest
         if s is not None:
             parts.append(f"robot {s.mode}, clipped {s.clipped}, refused {s.refused}")
@@ -404,7 +414,7 @@ class PolicyRunner:
         alphas = [a for _, a in self.alpha_log if a is not None]
         return {"ticks": c.ticks, "inferences": c.inferences, "commands": c.commands, "targets_sent": c.targets_sent,
                 "targets_dropped": c.targets_dropped, "fallbacks": c.fallbacks, "refused": dict(c.refused),
-                "late_ticks": c.late_ticks, "bad_chunks": c.bad_chunks, "send_errors": c.send_errors,
+                "late_ticks": c.late_ticks, "skipped_ticks": c.skipped_ticks, "bad_chunks": c.bad_chunks, "send_errors": c.send_errors,
                 "alpha_mean": float(np.mean(alphas)) if alphas else None}
 
 
