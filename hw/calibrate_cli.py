@@ -30,7 +30,9 @@ def subcommand(fn: Callable[[argparse._SubParsersAction], None]) -> Callable[[ar
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("calibrate", help="calibration tools (gripper encoder, ...)",
-                       description="Calibration tools. Each writes a file the services load.")
+                       description="Calibration tools: gripper encoder, wrist-camera intrinsics, controller-to-tool "
+                                   "hand-eye, egocentric-camera extrinsics, clocks and latency. Each writes a file "
+                                   "the services load (docs/calibration.md).")
     cs = p.add_subparsers(dest="calibrate_command", metavar="WHAT")
     for fn in SUBCOMMANDS:
         fn(cs)

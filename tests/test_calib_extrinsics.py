@@ -4,6 +4,7 @@ robot base frame) on synthetic poses with a known transform plus noise, through 
 from __future__ import annotations
 
 import csv
+import time
 
 import numpy as np
 import pytest
@@ -34,6 +35,7 @@ from egoguide.hw.camera_model import (
     FisheyeCamera,
     PinholeCamera,
     load_calibration,
+    look_at,
     save_calibration,
 )
 from egoguide.hw.geometry import matrix_to_quat
@@ -180,3 +182,85 @@ def test_cli_refuses_a_checkerboard_for_extrinsics(tmp_path, capsys):
     rc = main(["calibrate", "handeye", "--intrinsics", str(tmp_path / "w.json"), "--frames", str(tmp_path / "rec"),
                "--board", "checkerboard:9x6:25", "--output", str(tmp_path / "o.json")])
     assert rc == 2 and "ChArUco" in capsys.readouterr().out
+
+
+class _BoardOnRobotCamera:
+    """Emulates the fixed egocentric camera looking at a board on the simulated robot's tool: each
+    frame renders the board where the robot holds it now (the physical camera is what it stands in for)."""
+
+    backend = "emulated-ego"
+    url = "emulated-ego://"
+    width, height, fps = EGO.width, EGO.height, 20.0
+
+    def __init__(self, robot, board, T_base_cam, T_tool_board) -> None:
+        self.robot, self.board = robot, board
+        self.T_cam_base, self.T_tool_board = inv(T_base_cam), T_tool_board
+        self.r = BoardRenderer(EGO, board, supersample=2)
+        self.g = np.random.default_rng(5)
+        self.n = 0
+
+    def open(self) -> None:
+        self._next = time.monotonic()
+
+    def read(self, timeout: float = 1.0):
+        import cv2
+
+        from egoguide.hw.camera import CameraFrame
+
+        time.sleep(max(0.0, self._next - time.monotonic()))
+        self._next = time.monotonic() + 1 / self.fps
+        s = self.robot.get_state()
+        img = self.r.render(self.T_cam_base @ s.tcp_matrix @ self.T_tool_board, self.g)
+        self.n += 1
+        return CameraFrame(time.monotonic_ns(), cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), self.n)
+
+    def close(self) -> None:
+        pass
+
+
+def test_cli_ego_camera_live_capture_with_the_simulated_robot(tmp_path, rng, capsys):
+    """The person moves the robot between prompts (here: the prompt callback streams setpoints to the
+    simulated arm until it arrives); the tool reads the robot's pose and takes a fresh image each time."""
+    from argparse import Namespace
+
+    from egoguide.hw.calibration.cli import cmd_ego_camera
+    from egoguide.hw.robot import make_robot
+    from egoguide.hw.sim.world import ROBOT_HOME, tool_rotation
+
+    board = BoardSpec.parse("charuco:6x4:60:45")
+    home = make_T(tool_rotation(np.pi / 2, 0.0), np.array(ROBOT_HOME) + [0.1, 0.0, 0.1])
+    # A camera 0.7 m from the home pose, looking at it; the board mounted facing the camera there.
+    T_base_cam = look_at(home[:3, 3] + [-0.35, -0.55, 0.3], home[:3, 3], up=(0, 0, 1.0))
+    R_face = T_base_cam[:3, :3]
+    T_tool_board = inv(home) @ make_T(R_face, home[:3, 3] - R_face @ board.centre)
+    robot = make_robot("sim", {"max_speed_m_s": 2.0, "max_speed_rad_s": 6.0})
+    cam = _BoardOnRobotCamera(robot, board, T_base_cam, T_tool_board)
+    targets = [home] + [make_T(rotation(rng.normal(size=3), np.radians(rng.uniform(12, 25))) @ home[:3, :3],
+                               home[:3, 3] + rng.uniform(-0.05, 0.05, 3)) for _ in range(9)]
+
+    def move(prompt: str) -> str:
+        T = targets[len(asked)]
+        asked.append(prompt)
+        end = time.monotonic() + 5
+        while time.monotonic() < end:
+            robot.send_target(T, 0.05)
+            mm, deg = pose_diff(robot.get_state().tcp_matrix, T)
+            if mm < 1e-5 and deg < 1e-3:
+                break
+            time.sleep(0.01)
+        time.sleep(0.06)  # settle: the next camera frame is taken after the robot stopped
+        return ""
+
+    asked: list[str] = []
+    save_calibration(tmp_path / "ego.json", CameraCalibration(EGO, name="ego"))
+    args = Namespace(intrinsics=str(tmp_path / "ego.json"), board=str(board), output=str(tmp_path / "out.json"),
+                     robot=None, robot_config=None, camera=None, poses=len(targets), max_views=60,
+                     max_view_rms=1.5, save=None, frames=None, log=None, listen=None, still_deg_s=1e9,
+                     still_m_s=1e9)
+    rc = cmd_ego_camera(args, ask=move, robot=robot, camera=cam)
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert len(asked) == len(targets) and text.count("captured") == len(targets), text
+    cal = load_calibration(tmp_path / "out.json")
+    mm, deg = pose_diff(cal.T_ref_cam, T_base_cam)
+    assert mm * 1000 < TOL_MM and deg < TOL_DEG, (mm * 1000, deg, text)

@@ -230,3 +230,21 @@ def test_import_opencv_filestorage_yaml_xml_and_ros_camera_info(tmp_path):
     round_trip = tmp_path / "rt.xml"
     write_opencv(round_trip, cal)
     assert np.allclose(import_opencv(round_trip).camera.D, cal.camera.D)
+
+
+def test_checkerboard_views_calibrate_too():
+    """A plain checkerboard (seen whole; its corner order may start from either end, which
+    intrinsics do not care about)."""
+    board = BoardSpec.parse("checkerboard:9x6:25")
+    g = np.random.default_rng(3)
+    r = BoardRenderer(TRUE, board, supersample=2)
+    det = board.detector()
+    views = []
+    for i, T in enumerate(calibration_views(TRUE, board, 10, g, max_tilt_deg=40)):
+        v = det.detect(r.render(T, g))
+        if v is not None:
+            assert len(v) == 40
+            views.append((f"c{i}", v))
+    assert len(views) >= 7
+    res = calibrate_fisheye(views, (W, H))
+    assert abs(res.camera.K[0, 0] / TRUE.K[0, 0] - 1) < 0.01 and res.rms_px < 0.5

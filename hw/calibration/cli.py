@@ -478,24 +478,29 @@ def add_ego_camera(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_ego_camera, still_deg_s=1e9, still_m_s=1e9)
 
 
-def _ego_live(args: argparse.Namespace, out: Out, ask: Callable[[str], str] = input) -> list[Any]:
+def _ego_live(args: argparse.Namespace, out: Out, ask: Callable[[str], str] = input, robot: Any = None,
+              camera: Any = None) -> list[Any]:
+    """Interactive capture: the person moves the robot, we read its tool pose and take an image.
+    ``robot``/``camera``: objects to use instead of those named by --robot/--camera (not connected yet)."""
     import tomllib
 
     import cv2
 
     from ..camera import CameraStream, open_camera
     from ..robot import make_robot
+    from .pose import pose_diff
     from .sources import CalibFrame
 
-    if not args.camera:
+    if camera is None and not args.camera:
         raise SystemExit("error: --robot needs --camera")
-    cfg = {}
-    if args.robot_config:
-        with open(args.robot_config, "rb") as fh:
-            d = tomllib.load(fh)
-        cfg = d.get("robot", {}).get(args.robot, d.get("robot", d))
-    robot = make_robot(args.robot, cfg)
-    stream = CameraStream(open_camera(args.camera)).start()
+    if robot is None:
+        cfg = {}
+        if args.robot_config:
+            with open(args.robot_config, "rb") as fh:
+                d = tomllib.load(fh)
+            cfg = d.get("robot", {}).get(args.robot, d.get("robot", d))
+        robot = make_robot(args.robot, cfg)
+    stream = CameraStream(camera if camera is not None else open_camera(args.camera)).start()
     frames = []
     try:
         robot.connect()
@@ -510,24 +515,24 @@ def _ego_live(args: argparse.Namespace, out: Out, ask: Callable[[str], str] = in
                 if time.monotonic() > end:
                     break
             s2 = robot.get_state()
-            if fr is None:
-                out("  no image from the camera; skipped")
+            if fr is None or fr.t_ns < s1.t_ns:
+                out("  no fresh image from the camera; skipped")
                 continue
-            from .pose import pose_diff
-
             mm, deg = pose_diff(s1.tcp_matrix, s2.tcp_matrix)
             if mm > 0.5 or deg > 0.05:
                 out(f"  the robot moved during the capture ({mm:.2f} mm, {deg:.3f}°): skipped")
                 continue
-            frames.append(CalibFrame(f"{k:06d}.png", fr.t_ns, image=cv2.cvtColor(fr.image, cv2.COLOR_BGR2GRAY),
-                                     pose=s2.tcp_matrix))
+            img = fr.image if fr.image.ndim == 2 else cv2.cvtColor(fr.image, cv2.COLOR_BGR2GRAY)
+            frames.append(CalibFrame(f"{k:06d}.png", fr.t_ns, image=img, pose=s2.tcp_matrix))
+            out(f"  pose {k + 1}: captured")
     finally:
         stream.stop()
         robot.disconnect()
     return frames
 
 
-def cmd_ego_camera(args: argparse.Namespace, out: Out = print, ask: Callable[[str], str] = input) -> int:
+def cmd_ego_camera(args: argparse.Namespace, out: Out = print, ask: Callable[[str], str] = input,
+                   robot: Any = None, camera: Any = None) -> int:
     import numpy as np
 
     from ..camera_model import CalibrationError, save_calibration
@@ -540,7 +545,8 @@ def cmd_ego_camera(args: argparse.Namespace, out: Out = print, ask: Callable[[st
         return 2
     try:
         cal = _intrinsics(args.intrinsics, out)
-        frames = _ego_live(args, out) if args.robot else _frames(args, view="head")
+        live = bool(args.robot) or robot is not None
+        frames = _ego_live(args, out, ask, robot, camera) if live else _frames(args, view="head")
         got = _board_views(frames, cal, board, args, out, still=False)
         if len(got) < 3:
             out("error: fewer than 3 views with the board and a robot pose")
