@@ -708,15 +708,15 @@ def cmd_fuzz(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     try:
         results = _run_all(runnable, engine, args.seconds, jobs, Path(work), args, seed)
+        wall = time.monotonic() - t0
+        note = ""
+        if wall > args.seconds * 1.2 + 5:
+            note = (f" (over the {args.seconds:.0f} s asked: every target fuzzes at least 1 s and its process "
+                    f"takes a while to start on this machine; --jobs or --target shortens it)")
+        print(f"wall time {wall:.1f} s{note}")
+        return _report(results, Path(args.artifacts))  # before the work folder (and its artifacts) goes
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    wall = time.monotonic() - t0
-    note = ""
-    if wall > args.seconds * 1.2 + 5:
-        note = (f" (over the {args.seconds:.0f} s asked: every target fuzzes at least 1 s and its process "
-                f"takes a while to start on this machine; --jobs or --target shortens it)")
-    print(f"wall time {wall:.1f} s{note}")
-    return _report(results, Path(args.artifacts))
 
 
 def _start(t: Target, engine: str, seconds: float, work: Path, args: argparse.Namespace, seed: int) -> _Run:

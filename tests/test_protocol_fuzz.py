@@ -126,3 +126,17 @@ def test_egoguide_fuzz_command_runs_and_exits_zero(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     assert "envelope" in r.stdout and "0 with findings" in r.stdout
     assert not (tmp_path / "f").exists()  # nothing found, nothing saved
+
+
+def test_the_mutation_engine_finds_a_planted_bug_and_saves_its_input(tmp_path):
+    def planted(data: bytes) -> None:
+        if b"\x63" in data[-3:]:  # a byte value the mutations reach quickly
+            raise KeyError("planted")
+
+    corpus = tmp_path / "corpus"
+    corpus.mkdir()
+    (corpus / "seed").write_bytes(b"\x00" * 16)
+    rc = fuzz._fuzz_random(Target("planted", "", planted, list), 20.0, corpus, tmp_path / "art", 5.0, 4096, 1)
+    assert rc == 77
+    (found,) = list((tmp_path / "art").iterdir())
+    assert found.name.startswith("crash-") and b"\x63" in found.read_bytes()[-3:]
