@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from . import types as _types
-from .errors import FieldError, NonFiniteError, OversizeError
+from .errors import FieldError, ImageError, NonFiniteError, OversizeError
 from .limits import DEFAULT_LIMITS, Limits
 from .types import (
     Image,
@@ -257,7 +257,7 @@ class _Gen:
             "_BLOB_MIN": BLOB_MIN, "_Pose": Pose, "_Image": Image, "_ImageBuilder": _types._ImageBuilder,
             "_PoseBuilder": _types._PoseBuilder, "_SIDE": DEFAULT_LIMITS.max_image_side,
             "_Q_LO": _types._Q_LO, "_Q_HI": _types._Q_HI, "_UNIT_LO": _types.UNIT_LO, "_UNIT_HI": _types.UNIT_HI, "_IMAGE_KEYS": _types._IMAGE_KEYS,
-            "_jpeg_size": _types.jpeg_size, "_bad_str": _bad_str, "_bad_bytes": _bad_bytes, "_bad_map": _bad_map,
+            "_jpeg_size": _types.jpeg_size, "_types": _types, "ImageError": ImageError, "_bad_str": _bad_str, "_bad_bytes": _bad_bytes, "_bad_map": _bad_map,
         }
         self.n = 0
 
@@ -320,9 +320,20 @@ class _Gen:
                 f"{ind}        _a, _b, _c, _d = _IMAGE_KEYS({x})",
                 f"{ind}    except KeyError:",
                 f"{ind}        pass",
-                f"{ind}if (_a == 'jpeg' and type(_b) is int and type(_c) is int and type(_d) is bytes",
-                f"{ind}        and 0 < _b <= lim.max_image_side and 0 < _c <= lim.max_image_side",
-                f"{ind}        and len(_d) <= lim.max_image_bytes and _jpeg_size(_d) == (_b, _c)):",
+                f"{ind}_e = None",
+                f"{ind}if _a == 'jpeg' and type(_d) is bytes:",
+                f"{ind}    for _f, _g in _types._JPEG_CACHE:  # jpeg_size's cache, without the call",
+                f"{ind}        if _d.startswith(_f):",
+                f"{ind}            _e = _g",
+                f"{ind}            break",
+                f"{ind}    else:",
+                f"{ind}        try:",
+                f"{ind}            _e = _jpeg_size(_d)",
+                f"{ind}        except ImageError:",
+                f"{ind}            pass",
+                f"{ind}_s = lim.max_image_side",
+                f"{ind}if (_e is not None and _e[0] == _b and _e[1] == _c and type(_b) is int and type(_c) is int",
+                f"{ind}        and 0 < _b <= _s and 0 < _c <= _s and len(_d) <= lim.max_image_bytes):",
                 f"{ind}    {x} = _new(_ImageBuilder)",
                 f"{ind}    {x}.data = _d",
                 f"{ind}    {x}.width = _b",
