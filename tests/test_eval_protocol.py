@@ -37,8 +37,9 @@ def test_oracle_eval_is_reproducible_per_seed_and_succeeds():
     assert _key(a) == _key(b)
     assert a.success_rate == 1.0 and a.progress_score == 1.0
     assert {t.termination for t in a.trials} == {"success"}
-    other = evaluate_spec("oracle", EvalConfig(task="pick_cube", trials=2, seed=5, time_limit_s=20))
-    assert [t.layout for t in other.trials] != [t.layout for t in a.trials]
+    # another seed: other layouts
+    other = [World("pick_cube", seed=trial_seed(5, i), mode="robot").layout for i in range(2)]
+    assert [{k: list(v) for k, v in lay.items()} for lay in other] != [t.layout for t in a.trials]
     assert "100% / 100.0%" in table([a])
 
 
