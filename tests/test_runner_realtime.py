@@ -97,7 +97,7 @@ def test_deploy_run_process_drives_the_bridge_process_over_udpm(tmp_path):
     try:
         time.sleep(1.0)
         cfg = tmp_path / "runner.toml"
-        cfg.write_text(f'[runner]\nlcm_url = "{url}"\nkey_file = "{keyfile}"\ntask = "pick_cube"\n'
+        cfg.write_text(f'[runner]\nlcm_url = "{url}"\nkey_file = "{keyfile}"\n'
                        f'store = "{tmp_path / "rollouts"}"\n')
         run = subprocess.run([sys.executable, "-m", "egoguide.cli.main", "deploy", "run", "--ckpt", "oracle",
                               "--robot", "sim", "--config", str(cfg), "--sim-link", link, "--duration", "3"],
@@ -109,7 +109,7 @@ def test_deploy_run_process_drives_the_bridge_process_over_udpm(tmp_path):
 
         st = Store(tmp_path / "rollouts", readonly=True)
         rows = st.catalog.episodes()
-        assert len(rows) == 1 and rows[0].frames >= 20
+        assert len(rows) == 1 and rows[0].frames >= 20 and rows[0].task == "pick_cube"  # the bridge's task
         st.close()
     finally:
         bridge.terminate()

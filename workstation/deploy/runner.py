@@ -532,20 +532,29 @@ def cmd_sim_calibration(args: argparse.Namespace) -> int:
     return 0
 
 
-def _sim_mirror(link: str, task: str) -> Callable[[], Any]:
-    """For the oracle in a process of its own: the world rebuilt from the bridge's sim link."""
+def _sim_mirror(link: str, task: str) -> tuple[Callable[[], Any], str]:
+    """For the oracle in a process of its own: the world rebuilt from the bridge's sim link. Returns
+    the world getter and the task the bridge's world is running (which wins over an empty ``task``)."""
+    from egoguide.hw.sim import World
     from egoguide.hw.sim.link import SimStateSubscriber
 
     host, _, port = link.rpartition(":")
     sub = SimStateSubscriber((host or "127.0.0.1", int(port)))
-    from egoguide.hw.sim import World
-
-    world = World(task, seed=0, mode="robot")
+    first = sub.poll(5.0)
+    if first is None:
+        sub.close()
+        raise RunnerConfigError(f"no simulated world publishing at {link} (robot-bridge run --robot sim "
+                                f"--sim-link {link})")
+    live = str(first.state.get("task", ""))
+    if task and task != live:
+        sub.close()
+        raise RunnerConfigError(f"the bridge's simulated world runs task {live!r}, not {task!r}")
+    world = World(live, seed=0, mode="robot")
 
     def get() -> Any:
         st = sub.poll(0.0)
         if st is None:
-            raise RunnerConfigError(f"no simulated world publishing at {link}")
+            raise ValueError(f"no simulated world state from {link}")
         world.apply_render_state(st.state)
         h = world.held
         if h is not None and h.grasp is None:  # the grasp is not on the link: it is where the fingers hold it
@@ -556,7 +565,7 @@ def _sim_mirror(link: str, task: str) -> Callable[[], Any]:
                 b.grasp = None
         return world
 
-    return get
+    return get, live
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -585,7 +594,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.ckpt == "oracle":
             if robot != "sim":
                 raise RunnerConfigError("the oracle policy runs on the simulated robot only")
-            world_fn = _sim_mirror(args.sim_link, cfg.task or "pick_cube")
+            world_fn, cfg.task = _sim_mirror(args.sim_link, cfg.task)
         policy = load_policy_spec(args.ckpt, cfg.device, cfg.seed, world_fn)
     except (RunnerConfigError, FileNotFoundError, ValueError) as e:
         print(f"deploy: {e}", file=sys.stderr)
