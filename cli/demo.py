@@ -283,6 +283,7 @@ class Demo:
         self._live_len = 0
         self._last_live = 0.0
         self._live_text = ""
+        self._live_phase = ""
         self.to_show: list[tuple[str, float]] = []
 
     # -- output ---------------------------------------------------------------------------------
@@ -292,19 +293,19 @@ class Demo:
             self._live_len = 0
         self.print(text)
 
-    def live(self, text: str) -> None:
-        """The status line: rewritten in place on a terminal; elsewhere printed when it changes, at
-        most every 2 s (a log stays readable)."""
+    def live(self, text: str, phase: str = "") -> None:
+        """The status line: rewritten in place on a terminal; elsewhere printed when the phase changes,
+        or when it changes and 2 s have passed (a log stays readable)."""
         now = time.monotonic()
         if self.tty:
             line = text[:shutil.get_terminal_size((100, 20)).columns - 1]
             sys.stdout.write("\r" + line + " " * max(0, self._live_len - len(line)))
             sys.stdout.flush()
             self._live_len = len(line)
-        elif text != self._live_text and now - self._last_live >= 2.0:
+        elif phase != self._live_phase or (text != self._live_text and now - self._last_live >= 2.0):
             self.print(text)
             self._last_live = now
-        self._live_text = text
+        self._live_text, self._live_phase = text, phase
 
     def clock(self) -> str:
         s = int(time.monotonic() - self.t0)
@@ -523,17 +524,21 @@ min_items = 10  # a small demo: novelty from the third episode on (the default, 
         why = f"  [{', '.join(dict.fromkeys(codes)) or reasons[:80]}]" if reasons else ""
         self.say(f"  [{self.clock()}] episode {k:>2}/{p.total} {ev:<8} {frames:4d} frames{how}{at}{why}")
 
+    def phase(self) -> tuple[int, str]:
+        """(episode number, what the person is doing) as far as the headset's output tells."""
+        p = self.p
+        recording = len(p.started) > len(p.summaries)
+        n = max(1, min(len(p.started) + (0 if recording else 1), p.total))
+        if recording:
+            return n, "recording"
+        if len(p.summaries) >= p.total:
+            return n, "finishing"
+        return n, "trying starts" if self.a.mode == "guided" else "getting ready"
+
     def status_text(self) -> str:
         p = self.p
         g = p.guidance
-        recording = len(p.started) > len(p.summaries)
-        n = min(len(p.started) + (0 if recording else 1), p.total)
-        if recording:
-            phase = "recording    "
-        elif len(p.summaries) >= p.total:
-            phase = "finishing    "
-        else:
-            phase = "trying starts" if self.a.mode == "guided" else "getting ready"
+        n, phase = self.phase()
         note = ""
         if g.t and time.monotonic() - g.t > 2.0:
             note = "  (no guidance for 2 s)"
@@ -541,7 +546,7 @@ min_items = 10  # a small demo: novelty from the third episode on (the default, 
             first = g.status.split(";")[0].strip()
             note = "  (" + ("no novelty yet: " if g.wrist is None and g.head is None and g.pose is None else "") + \
                 (first if len(first) <= 60 else first[:59] + "…") + ")"
-        return (f"  [{self.clock()}] {max(n, 1):>2}/{p.total} {phase}  {g.text()} | {p.accepted} accepted, "
+        return (f"  [{self.clock()}] {n:>2}/{p.total} {phase:<13}  {g.text()} | {p.accepted} accepted, "
                 f"{p.rejected} rejected{note}")
 
     def run(self) -> None:
@@ -566,7 +571,8 @@ min_items = 10  # a small demo: novelty from the third episode on (the default, 
             if not self.children["headset"].alive and not open_output:
                 break  # the person has done every episode
             if p.guidance_count:
-                self.live(self.status_text())
+                n, phase = self.phase()
+                self.live(self.status_text(), f"{n} {phase}")
             time.sleep(0.1)
         if len(p.summaries) < p.total:
             raise DemoError(f"the simulated headset stopped after {len(p.summaries)} of {p.total} episodes; "

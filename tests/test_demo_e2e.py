@@ -4,6 +4,7 @@ on loopback, a short guided collection, the dataset table, and clean-up (also wh
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -96,7 +97,9 @@ def test_demo_collects_filters_stores_and_reports(tmp_path):
     text = run.text
     assert rc == 0, text
     assert "workstation ready" in text and "edge ready" in text
-    assert "trying starts" in text and "novelty wrist" in text  # the live line, from Guidance at the headset
+    # the live line, from the Guidance the headset receives, while trying starts and while recording
+    for phase in ("trying starts", "recording"):
+        assert re.search(rf"\d/2 {phase} +wrist +(--|\d+) +head +(--|\d+) +pose +(--|\d+) \|", text), text
     for k in (1, 2):
         assert any(f"episode  {k}/2 accepted" in ln or f"episode  {k}/2 rejected" in ln for ln in run.lines), text
     assert "# Episodes" in text and "pick_cube" in text and "egoguide demo: done" in text
