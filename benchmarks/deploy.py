@@ -17,9 +17,10 @@ deployment add theirs the same way):
   by side on the same messages) and the bridge (receive -> setpoint: validation, clipping and the
   wait for the next control cycle), with the per-command processing time in the bridge.
 - ``bridge_loop``: the bridge's own control-loop period at 100 Hz (jitter p99).
-- ``runner_loop``: the policy runner's 10 Hz loop (absolute deadlines) with ``sim://`` cameras and the
-  scripted oracle (``EGOGUIDE_BENCH_CKPT=run/folder`` for a trained policy): period, its error (goal:
-  p99 <= 5 ms), lateness against the deadline, the work per tick.
+- ``runner_loop`` / ``runner_loop_policy``: the policy runner's 10 Hz loop (absolute deadlines) with
+  ``sim://`` cameras, driven by the scripted oracle / by a learned Wrist-Only policy (the quick
+  paper-tables size, or ``EGOGUIDE_BENCH_CKPT=run/folder``): period, its error (goal: p99 <= 5 ms),
+  lateness against the deadline, the work per tick, the policy's inference time.
 - ``policy_to_robot``: policy output -> the bridge's first setpoint to the arm for that command, split
   into runner (schedule, encode, send), bus and bridge (checks, clipping, waiting for its cycle).
 
@@ -274,10 +275,33 @@ class RunnerHarness:
         self.rt.close()
 
 
-def fig_runner_loop(url: str, seconds: float) -> dict[str, Any]:
+def _bench_policy() -> str:
+    """A learned policy for the loop figure: the checkpoint in EGOGUIDE_BENCH_CKPT, else a Wrist-Only
+    policy of the paper-tables quick size (64 px, conv 16-32-64, 2 blocks of 128) trained for a few
+    steps on synthetic episodes (its weights do not matter for timing; its size does)."""
+    ckpt = os.environ.get("EGOGUIDE_BENCH_CKPT", "")
+    if ckpt:
+        return ckpt
+    import tempfile
+
+    import torch
+
+    from egoguide.workstation.policy import DataConfig, ModelConfig, PolicyConfig, TrainConfig
+    from egoguide.workstation.policy.train import train
+
+    torch.set_num_threads(1)
+    out = Path(tempfile.mkdtemp(prefix="egoguide-bench-policy-"))
+    cfg = PolicyConfig(kind="base", data=DataConfig(image_size=64, num_workers=0),
+                       model=ModelConfig(conv_channels=(16, 32, 64), hidden=128, blocks=2),
+                       train=TrainConfig(steps=4, batch_size=8, save_every=4, val_every=4, val_batches=1))
+    train("base", "synthetic:gate?episodes=4&length=24&size=64&task=pick_cube", out, cfg, progress=False)
+    return str(out)
+
+
+def fig_runner_loop(url: str, seconds: float, ckpt: str = "oracle") -> dict[str, Any]:
     """The runner's 10 Hz loop: period (wake to wake) and its error, wake lateness against the absolute
     deadline, and what a tick spends (observation + policy + command)."""
-    with RunnerHarness(url, os.environ.get("EGOGUIDE_BENCH_CKPT", "oracle")) as h:
+    with RunnerHarness(url, ckpt) as h:
         r = h.runner
         r.run(max_ticks=int(seconds * 10))
         ticks = list(r.ticks)
@@ -288,7 +312,7 @@ def fig_runner_loop(url: str, seconds: float) -> dict[str, Any]:
     work = [(t.sent_ns - t.wake_ns) / MS for t in ticks[2:] if t.sent_ns]
     err = np.abs(periods - PERIOD_S * 1e3)
     c = r.counters
-    return {"rate_hz": 10.0, "ticks": int(len(ticks)), "policy": os.environ.get("EGOGUIDE_BENCH_CKPT", "oracle"),
+    return {"rate_hz": 10.0, "ticks": int(len(ticks)), "policy": "oracle" if ckpt == "oracle" else "learned (base)",
             "period_ms": summary(list(periods)), "period_error_ms": summary(list(err)),
             "wake_late_ms": summary(list(late)), "tick_work_ms": summary(work),
             "predict_ms": summary([t.predict_ms for t in ticks if t.inferred]),
@@ -335,6 +359,7 @@ FIGURES: dict[str, tuple[Callable[[str, Any], dict[str, Any]], tuple[Any, Any]]]
     "latency": (fig_latency, (150, 40)),
     "bridge_loop": (fig_bridge_loop, (10.0, 3.0)),
     "runner_loop": (fig_runner_loop, (60.0, 10.0)),
+    "runner_loop_policy": (lambda url, sec: fig_runner_loop(url, sec, _bench_policy()), (60.0, 10.0)),
     "policy_to_robot": (fig_policy_to_robot, (30.0, 8.0)),
 }
 
@@ -380,8 +405,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[deploy] {name} over {tname} ...", file=sys.stderr, flush=True)
             results[name][tname] = fn(url, quick if args.quick else full)
     print(table(results))
-    for tname, r in results.get("runner_loop", {}).items():
-        print(f"runner_loop/{tname}: period error p99 {r['period_error_ms']['p99']:.2f} ms "
+    for tname, r in [(f"{f}/{t}", x) for f in ("runner_loop", "runner_loop_policy") for t, x in results.get(f, {}).items()]:
+        print(f"{tname}: period error p99 {r['period_error_ms']['p99']:.2f} ms "
               f"(goal <= {r['goal_p99_error_ms']:.0f} ms: {'met' if r['p99_error_within_goal'] else 'NOT met'})")
     w = results.get("watchdog", {})
     for tname, r in w.items():
