@@ -137,19 +137,25 @@ def bench_latency(size: int, iters: int) -> dict[str, Any]:
     pols["gerp_unstacked"] = unfused
     names = ["base", "direct", "gerp", "gerp_unstacked"]
     times: dict[str, list[float]] = {k: [] for k in names}
+    cpu: dict[str, list[float]] = {k: [] for k in names}
     for i in range(iters + 20):
         for k in names:
-            t = time.perf_counter()
+            c, t = time.thread_time(), time.perf_counter()
             pols[k].predict(obs)
             if i >= 20:
                 times[k].append(time.perf_counter() - t)
+                cpu[k].append(time.thread_time() - c)
     out: dict[str, Any] = {"image_size": size, "iters": iters}
     for k in names:
-        ms = np.array(times[k]) * 1e3
+        ms, cms = np.array(times[k]) * 1e3, np.array(cpu[k]) * 1e3
+        # wall time is what the runner sees; CPU time of the calling thread is the policy's own cost
+        # (the same on a quiet machine, lower than wall where other processes take the cores)
         out[k] = {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-                  "mean_ms": float(ms.mean())}
+                  "mean_ms": float(ms.mean()), "cpu_p50_ms": float(np.percentile(cms, 50)),
+                  "cpu_p99_ms": float(np.percentile(cms, 99))}
     out["gerp_over_base_p50"] = out["gerp"]["p50_ms"] / out["base"]["p50_ms"]
     out["gerp_over_base_p99"] = out["gerp"]["p99_ms"] / out["base"]["p99_ms"]
+    out["gerp_over_base_cpu_p50"] = out["gerp"]["cpu_p50_ms"] / out["base"]["cpu_p50_ms"]
     return out
 
 
@@ -187,16 +193,21 @@ def main() -> int:
         print(f"  {label:22s} {tr[k]['samples_per_s']:10.1f} {tr[k]['ms_per_step']:9.1f}")
     e2e = res["train_e2e"]
     print(f"  base end to end (DataLoader, {e2e['workers']} workers): {e2e['samples_per_s']:.1f} samples/s")
-    print("\ninference, batch 1, Policy.predict (ms):")
+    print("\ninference, batch 1, Policy.predict (ms; wall p50/p99, then CPU time of the call):")
+    heads_wall = []
+    for r in res["latency"]:
+        heads_wall += [f"{r['image_size']}px p50", f"{r['image_size']}px p99"]
     heads = []
     for r in res["latency"]:
-        heads += [f"{r['image_size']}px p50", f"{r['image_size']}px p99"]
-    print(f"  {'':18s} " + " ".join(f"{h:>10s}" for h in heads))
+        heads += [f"{r['image_size']}px cpu50"]
+    print(f"  {'':18s} " + " ".join(f"{h:>10s}" for h in [*heads_wall, *heads]))
     for k, label in (("base", "Wrist-Only"), ("direct", "Wrist+Ego-Direct"), ("gerp", "GERP"),
                      ("gerp_unstacked", "GERP (unstacked)")):
-        print(f"  {label:18s} " + " ".join(f"{r[k]['p50_ms']:10.2f} {r[k]['p99_ms']:10.2f}" for r in res["latency"]))
+        print(f"  {label:18s} " + " ".join(f"{r[k]['p50_ms']:10.2f} {r[k]['p99_ms']:10.2f}" for r in res["latency"])
+              + " " + " ".join(f"{r[k]['cpu_p50_ms']:10.2f}" for r in res["latency"]))
     print("  GERP / Wrist-Only: " + ", ".join(f"{r['image_size']}px p50 {r['gerp_over_base_p50']:.2f}x "
-                                            f"p99 {r['gerp_over_base_p99']:.2f}x" for r in res["latency"]))
+                                            f"p99 {r['gerp_over_base_p99']:.2f}x cpu {r['gerp_over_base_cpu_p50']:.2f}x"
+                                            for r in res["latency"]))
     g = res["goals"]
     print(f"\ngoal (sim size): GERP p99 {g['gerp_p99_ms_at_sim_size']:.1f} ms <= 50 ms: {g['gerp_p99_le_50ms']}; "
           f"GERP/Wrist-Only p99 {g['gerp_over_base_p99']:.2f} <= 1.6: {g['gerp_le_1.6x_base']}")

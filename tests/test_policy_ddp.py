@@ -26,7 +26,7 @@ def _torchrun(args, tmp_path, timeout=240):
 def test_torchrun_runs_the_train_command_on_two_processes(tmp_path):
     out = tmp_path / "run"
     _torchrun(["-m", "egoguide.cli.main", "train", "base", "--data", DATA, "--out", str(out), "--steps", "3",
-               "--image-size", "16", "--batch-size", "4", "--channels", "8,16", "--hidden", "32", "--blocks", "1",
+               "--image-size", "16", "--batch-size", "4", "--channels", "8,16", "--head-channels", "8,16", "--hidden", "32", "--blocks", "1",
                "--workers", "0", "--threads", "1", "--device", "cpu", "--no-progress", "--log-every", "1"], tmp_path)
     meta = json.loads((out / "final" / "config.json").read_text())
     assert meta["world_size"] == 2 and meta["step"] == 3
@@ -49,7 +49,7 @@ SCRIPT = textwrap.dedent('''
         """Gradients of one fixed batch of n samples; under DDP each process takes its shard."""
         src = open_source("synthetic:gate?episodes=4&length=16&size=16")
         dc = DataConfig(image_size=16, augment=False)
-        mc = ModelConfig(conv_channels=(8, 16), keypoints=8, feature_dim=16, hidden=32, blocks=1, state_hidden=16,
+        mc = ModelConfig(conv_channels=(8, 16), head_channels=(8, 16), keypoints=8, feature_dim=16, hidden=32, blocks=1, state_hidden=16,
                          task_dim=8, time_dim=16, gate_hidden=16, composed_estimate="one_step")
         frames = load_frames(src, src.episodes())
         stats = compute_stats(frames, dc)

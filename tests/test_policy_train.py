@@ -77,7 +77,7 @@ def test_an_existing_run_is_not_overwritten(tmp_path):
 
 def test_cli_trains_base_then_gerp_and_writes_its_artefacts(tmp_path):
     data = "synthetic:gate?episodes=4&length=16&size=16"
-    common = ["--data", data, "--image-size", "16", "--steps", "6", "--batch-size", "8", "--channels", "8,16",
+    common = ["--data", data, "--image-size", "16", "--steps", "6", "--batch-size", "8", "--channels", "8,16", "--head-channels", "8,16",
               "--hidden", "32", "--blocks", "1", "--workers", "1", "--threads", "1", "--log-every", "2", "--val-every", "3",
               "--no-progress"]
     for kind, extra in (("base", []), ("gerp", ["--base", str(tmp_path / "base")])):

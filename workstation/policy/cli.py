@@ -53,7 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--encoder-path", help="local folder / hub id of the frozen DINOv2 or CLIP encoder")
     g.add_argument("--task-encoder", choices=["embedding", "clip"])
     g.add_argument("--task-model", help="local CLIP folder for --task-encoder clip")
-    g.add_argument("--channels", help="conv encoder channels, e.g. 32,64,128")
+    g.add_argument("--channels", help="wrist-view conv encoder channels, one stride-2 stage each, e.g. 32,64,128,128")
+    g.add_argument("--head-channels", help="egocentric-view conv encoder channels (default 16,32,64,128)")
     g.add_argument("--hidden", type=int)
     g.add_argument("--blocks", type=int)
     g.add_argument("--noise-samples", type=int, help="flow-matching draws per observation (default 1)")
@@ -109,6 +110,8 @@ def build_config(args: argparse.Namespace):
         d.augment = False
     if args.channels:
         m.conv_channels = tuple(int(c) for c in args.channels.split(","))
+    if args.head_channels:
+        m.head_channels = tuple(int(c) for c in args.head_channels.split(","))
     for attr, key in (("act_warmup", "act_warmup_frac"), ("act_ramp", "act_ramp_frac")):
         v = getattr(args, attr)
         if v is not None:

@@ -44,6 +44,10 @@ class ModelConfig:
     encoder_path: str | None = None  # local folder / hub id for the frozen pretrained encoders
     conv_channels: tuple[int, ...] = (32, 64, 128, 128)  # one stride-2 stage each
     conv_refine: bool = False  # an extra 3x3 conv at the last stage
+    # The egocentric (head) view's conv encoder, in Direct and GERP alike: lighter by default, since that
+    # view is the global cue (where things are) and the wrist view carries the fine detail; it keeps
+    # GERP's extra cost at batch 1 small. Empty: the same as conv_channels.
+    head_channels: tuple[int, ...] = (16, 32, 64, 128)
     keypoints: int = 32  # spatial-softmax keypoints of the conv encoder
     feature_dim: int = 128  # per-view image feature
     state_hidden: int = 128

@@ -114,9 +114,10 @@ class PretrainedImageEncoder(nn.Module):
         return self.proj(feats)
 
 
-def make_image_encoder(cfg) -> nn.Module:
+def make_image_encoder(cfg, view: str = "wrist") -> nn.Module:
     if cfg.encoder == "conv":
-        return ConvEncoder(cfg.conv_channels, cfg.keypoints, cfg.feature_dim, cfg.conv_refine)
+        ch = cfg.head_channels if (view == "head" and cfg.head_channels) else cfg.conv_channels
+        return ConvEncoder(ch, cfg.keypoints, cfg.feature_dim, cfg.conv_refine)
     if cfg.encoder in ("dinov2", "clip"):
         return PretrainedImageEncoder(cfg.encoder, cfg.encoder_path, cfg.feature_dim)
     raise ValueError(f"unknown image encoder {cfg.encoder!r} (conv, dinov2, clip)")

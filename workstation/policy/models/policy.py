@@ -58,7 +58,7 @@ class ObsEncoder(nn.Module):
                  stats: NormStats, data: DataConfig, out_dim: int, task_features: torch.Tensor | None = None):
         super().__init__()
         self.views, self.state_keys = tuple(views), tuple(state_keys)
-        self.images = nn.ModuleDict({v: make_image_encoder(cfg) for v in self.views})
+        self.images = nn.ModuleDict({v: make_image_encoder(cfg, v) for v in self.views})
         self.state_norm = nn.ModuleDict({k: Normalizer(stats[k], data.norm_mode, data.min_std)
                                          for k in self.state_keys})
         sdim = sum(n.dim for n in self.state_norm.values())
