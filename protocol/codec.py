@@ -45,6 +45,8 @@ TAG_LEN = 32
 TAG_PREFIX = b"\xa3tag\xc4\x20"  # fixstr "tag", then the bin8 header of a 32-byte value
 ENVELOPE_KEYS = ("v", "type", "src", "epoch", "seq", "t", "clk", "body")
 _ENVELOPE_GET = operator.itemgetter(*ENVELOPE_KEYS)
+_V_CURRENT = (PROTOCOL_MAJOR, PROTOCOL_MINOR)  # msgpack packs a tuple as an array; a constant allocates nothing
+_VERSIONS = {m: (PROTOCOL_MAJOR, m) for m in range(16)}
 _TYPES = MESSAGE_TYPES  # (msgpack yields ints >= -2^63, so t needs only its upper bound checked)
 _MAX_ID = 9223372036854775807  # seq and epoch: 0 .. 2^63-1 (C#: long, never negative)
 _INT64_MIN = -9223372036854775808
@@ -148,8 +150,8 @@ def encode(
             and _INT64_MIN <= t_ns <= _MAX_ID and 0 <= minor <= 255):
         raise _bad_envelope(sender, seq, t_ns, clock, epoch, minor)
     blobs: list[bytes] = []
-    env = {"v": [1, minor], "type": tname, "src": sender, "epoch": epoch, "seq": seq, "t": t_ns,
-           "clk": clock, "body": None}
+    env = {"v": _V_CURRENT if minor == PROTOCOL_MINOR else (PROTOCOL_MAJOR, minor), "type": tname,
+           "src": sender, "epoch": epoch, "seq": seq, "t": t_ns, "clk": clock, "body": None}
     k = None if key is None or not key else _key_bytes(key)
     if k is not None:
         env["tag"] = _TAG_PLACEHOLDER
@@ -162,12 +164,18 @@ def encode(
         blobs = []
         env["body"] = msg._to_wire_checked(msg, blobs)
         packed = _pack(env)
-    chunks = _splice(packed, blobs) if blobs else [packed]
-    if chunks is None:  # the placeholder turned up elsewhere too: pack the plain body instead
-        env["body"] = msg._to_body(msg)
-        chunks = [_pack(env)]
-    if k is None:
-        return chunks[0] if len(chunks) == 1 else b"".join(chunks)
+    if not blobs:
+        if k is None:
+            return packed  # type: ignore[no-any-return]
+        chunks = [packed]
+    else:
+        spliced = _splice(packed, blobs)
+        if spliced is None:  # the placeholder turned up elsewhere too: pack the plain body instead
+            env["body"] = msg._to_body(msg)
+            spliced = [_pack(env)]
+        if k is None:
+            return b"".join(spliced)
+        chunks = spliced
     # The tag covers every byte before its own 32; feed the chunks to the HMAC without joining them.
     chunks[-1] = chunks[-1][:-TAG_LEN]
     h = hmac.new(k, None, _sha256)
@@ -195,13 +203,13 @@ def _splice(packed: bytes, blobs: list[bytes]) -> list[bytes] | None:
     parts = packed.split(_BLOB_MARK)
     if len(parts) != len(blobs) + 1:
         return None
-    out = [parts[0]]
     i = 1
-    for blob in blobs:  # blobs are >= BLOB_MIN (2 KiB) long: bin16 or bin32
+    for blob in blobs:  # blobs are >= BLOB_MIN (2 KiB) long: bin16 or bin32. In place, no new lists.
         n = len(blob)
-        out += (_BIN16(0xC5, n) if n < 0x10000 else _BIN32(0xC6, n), blob, parts[i])
-        i += 1
-    return out
+        parts.insert(i, _BIN16(0xC5, n) if n < 0x10000 else _BIN32(0xC6, n))
+        parts.insert(i + 1, blob)
+        i += 3
+    return parts
 
 
 def _no_ext(code: int, data: bytes) -> Any:
@@ -293,18 +301,15 @@ class _EnvelopeBuilder:
 
 
 def decode_envelope(
-    data: bytes | bytearray | memoryview, key: bytes | str | None = None, limits: Limits = DEFAULT_LIMITS
+    data: bytes | bytearray | memoryview, key: bytes | str | None = None, limits: Limits = DEFAULT_LIMITS,
+    *, _msg_only: bool = False,
 ) -> Envelope:
     """Decode and validate one message. Raises ``ProtocolError`` (a subclass per cause) on bad input.
 
     With ``key``, the message must carry a valid tag (checked before parsing). Without one, a tag that
-    is present is checked for form only and ``authenticated`` is False.
+    is present is checked for form only and ``authenticated`` is False. (``_msg_only`` is how ``decode``
+    skips building the Envelope.)
     """
-    return _decode(data, key, limits, True)  # type: ignore[no-any-return]
-
-
-def _decode(data: bytes | bytearray | memoryview, key: bytes | str | None, limits: Limits, full: bool) -> Any:
-    """The message, or (``full``) its Envelope: one function so that ``decode`` skips building the Envelope."""
     if type(data) is not bytes:
         if not isinstance(data, bytearray | memoryview):
             raise TypeError(f"decode needs bytes, got {type(data).__name__}")
@@ -335,7 +340,14 @@ def _decode(data: bytes | bytearray | memoryview, key: bytes | str | None, limit
         raise ProtocolError(f"envelope is not a map (got {type(env).__name__})")
     # Fast path: one combined test of a well-formed envelope; _envelope_error explains a refusal.
     try:
-        v, tname, src, epoch, seq, t, clk, body = _ENVELOPE_GET(env)
+        v = env["v"]
+        tname = env["type"]
+        src = env["src"]
+        epoch = env["epoch"]
+        seq = env["seq"]
+        t = env["t"]
+        clk = env["clk"]
+        body = env["body"]
         cls = _TYPES.get(tname) if type(tname) is str else None
     except KeyError:
         cls = None
@@ -359,8 +371,8 @@ def _decode(data: bytes | bytearray | memoryview, key: bytes | str | None, limit
     elif authenticated:  # the trailing bytes looked like a tag but the envelope has none
         raise AuthError("envelope: missing HMAC tag but a key is configured")
     msg = cls._from_body(body, limits, tname)  # type: ignore[attr-defined]
-    if not full:
-        return msg
+    if _msg_only:
+        return msg  # type: ignore[no-any-return]
     out: Any = _new(_EnvelopeBuilder)
     out.msg = msg
     out.sender = src
@@ -368,7 +380,7 @@ def _decode(data: bytes | bytearray | memoryview, key: bytes | str | None, limit
     out.t_ns = t
     out.clock = clk
     out.epoch = epoch
-    out.version = (PROTOCOL_MAJOR, v[1])
+    out.version = _VERSIONS.get(v[1]) or (PROTOCOL_MAJOR, v[1])  # a shared tuple for the usual minors
     out.authenticated = authenticated
     out.size = n
     out.__class__ = Envelope
@@ -379,7 +391,7 @@ def decode(
     data: bytes | bytearray | memoryview, key: bytes | str | None = None, limits: Limits = DEFAULT_LIMITS
 ) -> Any:
     """Decode one message (the body only). See ``decode_envelope`` for sender, sequence and time."""
-    return _decode(data, key, limits, False)
+    return decode_envelope(data, key, limits, _msg_only=True)
 
 
 _last_epoch = 0

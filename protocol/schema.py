@@ -317,7 +317,10 @@ class _Gen:
                 f"{ind}_a = None",
                 f"{ind}if type({x}) is dict:",
                 f"{ind}    try:",
-                f"{ind}        _a, _b, _c, _d = _IMAGE_KEYS({x})",
+                f"{ind}        _a = {x}['fmt']",
+                f"{ind}        _b = {x}['w']",
+                f"{ind}        _c = {x}['h']",
+                f"{ind}        _d = {x}['data']",
                 f"{ind}    except KeyError:",
                 f"{ind}        pass",
                 f"{ind}_e = None",
@@ -531,9 +534,11 @@ class _Gen:
             dl += ["    try:", f"        f{k0} = v[{i0.name!r}]", "    except KeyError:",
                    f"        (f{k0},) = {get_slow}(v, name)"]
         elif wire:
-            getter = self.const(operator.itemgetter(*(info.name for _, info in wire)), "getall")
-            dl += ["    try:", f"        {wvars} = {getter}(v)", "    except KeyError:",
-                   f"        {wvars} = {get_slow}(v, name)"]
+            # Plain subscripts rather than one itemgetter: as fast, and no tuple for the garbage
+            # collector to count (fewer gen-0 collections per message).
+            dl.append("    try:")
+            dl += [f"        f{k} = v[{info.name!r}]" for k, info in wire]
+            dl += ["    except KeyError:", f"        {wvars} = {get_slow}(v, name)"]
         for k, info in enumerate(infos):
             f = dc_fields[info.name]
             if not info.wire:
