@@ -209,10 +209,10 @@ class _BoardOnRobotCamera:
 
         time.sleep(max(0.0, self._next - time.monotonic()))
         self._next = time.monotonic() + 1 / self.fps
-        s = self.robot.get_state()
+        s = self.robot.get_state()  # the "exposure": the frame is stamped with this moment
         img = self.r.render(self.T_cam_base @ s.tcp_matrix @ self.T_tool_board, self.g)
         self.n += 1
-        return CameraFrame(time.monotonic_ns(), cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), self.n)
+        return CameraFrame(s.t_ns, cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), self.n)
 
     def close(self) -> None:
         pass
@@ -248,7 +248,7 @@ def test_cli_ego_camera_live_capture_with_the_simulated_robot(tmp_path, rng, cap
             if mm < 1e-5 and deg < 1e-3:
                 break
             time.sleep(0.01)
-        time.sleep(0.06)  # settle: the next camera frame is taken after the robot stopped
+        time.sleep(0.1)  # settle, as a person would
         return ""
 
     asked: list[str] = []

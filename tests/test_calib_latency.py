@@ -254,3 +254,70 @@ def test_the_edge_subtracts_the_camera_delay_from_frame_times(tmp_path):
         assert f.wrist_image is not None and f.t_ns == svc._last_frame_t - 23_500_000
     finally:
         svc.close()
+
+
+def _edge_frames(frames, tp, ctrl):
+    """What the edge sends for that swing: each wrist JPEG with the controller pose interpolated to
+    the frame's (late) timestamp, as the edge pairs them."""
+    from egoguide.hw.calibration.sources import PoseStream
+    from egoguide.hw.geometry import matrix_to_pose
+    from egoguide.protocol import EdgeFrame, Image
+
+    stream = PoseStream(tp, ctrl)
+    out = []
+    for k, (t, img) in enumerate(frames):
+        T = stream.at(t)
+        if T is None:
+            continue
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+        out.append(EdgeFrame(index=k, t_ns=t, wrist_image=Image(buf.tobytes(), W, H), wrist_pose=matrix_to_pose(T),
+                             recording=True, task="latency"))
+    return out
+
+
+def test_cli_reads_a_session_log_and_adds_the_delay_already_applied(tmp_path, late, capsys):
+    """EdgeFrames in a workstation session log (an LCM log, written by the daemon's own writer): the
+    poses are the edge's pairing at 30 Hz. The edge applied 10 ms while recording; the file gets the total."""
+    from egoguide.protocol import encode
+    from egoguide.protocol.channels import EDGE_FRAME
+    from egoguide.workstation.sessionlog import SessionLog
+
+    delay, frames, tp, ctrl = late
+    # the edge had already been correcting by 10 ms: its frame times are 10 ms earlier than raw
+    efs = _edge_frames([(t - 10_000_000, img) for t, img in frames], tp, ctrl)
+    log = SessionLog(tmp_path / "sessions", "swing")
+    for f in efs:
+        log.write(EDGE_FRAME, encode(f, sender="edge-01", clock="edge"))
+    log.close()
+    save_latency(tmp_path / "latency.json", LatencyCalibration(10.0))
+    save_calibration(tmp_path / "wrist.json", CameraCalibration(CAM, name="wrist"))
+    rc = main(["calibrate", "latency", "--log", str(log.path), "--intrinsics", str(tmp_path / "wrist.json"),
+               "--output", str(tmp_path / "latency.json")])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    cal = load_latency(tmp_path / "latency.json")
+    assert cal.applied_ms == 10.0 and abs(cal.camera_delay_ms - delay * 1e3) < TOL_MS, text
+    assert abs(cal.measured_ms - (delay * 1e3 - 10.0)) < TOL_MS
+
+
+def test_frames_received_live_over_udp(late):
+    from egoguide.hw.calibration.sources import frames_from_listen
+
+    _delay, frames, tp, ctrl = late
+    efs = _edge_frames(frames[:30], tp, ctrl)
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    got: list = []
+    th = threading.Thread(target=lambda: got.extend(frames_from_listen(f"udp://?bind=127.0.0.1:{port}", 1.5)))
+    th.start()
+    time.sleep(0.3)
+    tx = open_transport(f"udp://127.0.0.1:{port}?bind=127.0.0.1:0", sender="edge-01", clock="edge")
+    for f in efs:
+        tx.send(f)
+        time.sleep(0.005)
+    tx.close()
+    th.join(5)
+    assert [g.t_ns for g in got] == [f.t_ns for f in efs]
+    assert got[0].load(grey=True).shape == (H, W) and got[0].pose is not None
