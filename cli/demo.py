@@ -356,6 +356,7 @@ urls = ["udp://?bind=127.0.0.1:{ws}"]
 session = {json.dumps(self.session)}
 scene = {json.dumps("sim:" + a.task)}
 operator = "simulated person"
+{"" if a.mode == "guided" else "guided = false  # the person ignores the guidance it receives"}
 
 [filters]
 {filters}
