@@ -47,6 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--val-fraction", type=float, help="episode-level validation share (default 0.03)")
     g.add_argument("--norm", choices=["mean_std", "quantiles"])
     g.add_argument("--no-augment", action="store_true")
+    g.add_argument("--no-world-pose", action="store_true",
+                   help="leave T^W in the collection frame out of the base's state (only the relative history and "
+                        "widths): for robots whose base frame is not the collection frame")
     g.add_argument("--workers", type=int, help="DataLoader workers per process (default 2)")
     g = p.add_argument_group("model")
     g.add_argument("--encoder", choices=["conv", "dinov2", "clip"])
@@ -108,6 +111,8 @@ def build_config(args: argparse.Namespace):
             setattr(obj, key, v)
     if args.no_augment:
         d.augment = False
+    if args.no_world_pose:
+        d.world_pose_in_state = False
     if args.channels:
         m.conv_channels = tuple(int(c) for c in args.channels.split(","))
     if args.head_channels:

@@ -192,8 +192,9 @@ class Trainer:
                 if base_path:
                     base, bmeta, bstats = ck.load_base_policy(base_path)
                     bcfg = PolicyConfig.from_dict(bmeta["config"]).data
+                    # what the frozen base was trained on must not change under it
                     for name in ("chunk", "action_offset", "state_frames", "norm_mode", "min_std",
-                                 "world_pose_in_state"):
+                                 "world_pose_in_state", "image_size", "resize", "crop_frac"):
                         if getattr(bcfg, name) != getattr(cfg.data, name):
                             log.info("gerp: data.%s = %r taken from the base", name, getattr(bcfg, name))
                             setattr(cfg.data, name, getattr(bcfg, name))
