@@ -205,3 +205,18 @@ def test_token_file_is_made_private_and_reused(tmp_path):
     assert len(t1) >= 30 and (p.stat().st_mode & 0o777) == 0o600
     assert load_or_make_token(p) == t1
     assert is_loopback("127.0.0.5") and is_loopback("::1") and not is_loopback("10.1.2.3") and not is_loopback(None)
+
+
+def test_an_unusable_token_file_stops_only_a_dashboard_open_to_other_machines(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    bad = str(tmp_path / "afile" / "dashboard.token")  # under a file: cannot be created, even by root
+    local = DashboardService(DashboardConfig(enabled=True, bind="127.0.0.1:0", token_file=bad), state_dir=tmp_path)
+    local.start()
+    try:
+        assert local.server is not None and not local.error  # loopback only: no token needed
+        assert _get(f"http://127.0.0.1:{local.server.port}/healthz")[0] == 200
+    finally:
+        local.stop()
+    public = DashboardService(DashboardConfig(enabled=True, bind="0.0.0.0:0", token_file=bad), state_dir=tmp_path)
+    public.start()
+    assert public.server is None and "access token" in public.status()

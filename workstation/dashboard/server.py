@@ -185,7 +185,16 @@ class DashboardServer:
         self.token_file = None
         if not token:
             self.token_file = Path(cfg.token_file or Path(service.state_dir) / "dashboard.token")
-            token = load_or_make_token(self.token_file)
+            try:
+                token = load_or_make_token(self.token_file)
+            except OSError as e:
+                if not is_loopback(cfg.host):
+                    raise OSError(f"cannot read or create the access token {self.token_file}: "
+                                  f"{e.strerror or e}") from None
+                # Bound to loopback only: no other machine can connect, so no token is needed.
+                log.warning("dashboard: no access token (%s: %s); only this host can open it", self.token_file,
+                            e.strerror or e)
+                token = ""
         self.access = Access(token, cfg.require_token_on_loopback)
         self.app = make_app(service, self.access)
         self._server: Any = None

@@ -89,7 +89,9 @@ class DashboardService(FrameConsumer):
             self.server = DashboardServer(self).start()
             self.url = self.server.url
         except OSError as e:  # the port is taken, the address is not ours: no dashboard, daemon runs on
-            self.error = f"dashboard not started: cannot listen on {self.config.bind}: {e.strerror or e}"
+            why = e.strerror or str(e)
+            self.error = (f"dashboard not started: cannot listen on {self.config.bind}: {why}" if e.errno
+                          else f"dashboard not started: {why}")
             log.error("%s", self.error)
 
     def stop(self) -> None:
