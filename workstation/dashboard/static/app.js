@@ -145,7 +145,7 @@
       spark(c.nov[k].canvas, n.history.map(h => [h[0], h[i + 1]]), 0, 100, colors[k], windowS);
     });
     c.novStatus.textContent = n.age_s === null ? "no guidance yet" :
-      (n.status ? n.status + " · " : "") + "updated " + ago(n.age_s) + (n.latency_ms !== null ? " · " + fmt(n.latency_ms, 0, " ms") : "");
+      (n.status ? n.status + " · " : "") + "updated " + ago(n.age_s) + (n.latency_ms !== null ? " · latency " + fmt(n.latency_ms, 0, " ms") : "");
     const pair = r.sync_history.map(h => [h[0], h[1] === null ? null : Math.abs(h[1])]);
     spark(c.syncSpark, pair, 0, null, "#d29922", windowS);
     const vals = pair.map(p => p[1]).filter(v => v !== null);
