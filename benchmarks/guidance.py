@@ -180,6 +180,7 @@ def bench_scoring(sizes: list[int], dims: list[int], bw: float, reps: int) -> li
             bound = read_mb / 1e3 / bw * 1e3 if n >= 100_000 else None
             rows.append({"dim": d, "items": n, "ours_ms": to["p50_ms"], "ours_p99_ms": to["p99_ms"],
                          "ours_min_ms": to["min_ms"], "faiss_min_ms": tf["min_ms"],
+                         "ours_cpu1_ms": to["cpu1_ms"], "faiss_cpu1_ms": tf["cpu1_ms"],
                          "faiss_flat_ms": tf["p50_ms"], "ratio_vs_faiss": to["p50_ms"] / tf["p50_ms"],
                          "pose_ms": tp["p50_ms"], "read_mb": read_mb, "bandwidth_bound_ms": bound})
             print(f"  scoring D={d:<4} n={n:>7}: ours {to['p50_ms']:7.2f} ms (p99 {to['p99_ms']:.2f})  faiss flat "
@@ -207,10 +208,23 @@ def _time_scoring(mems, idxs, refs, qs, pm, pq, reps):
     a, b = ours(), theirs()  # the two paths give the same novelty
     for sa, sb in zip(a[:4], b[:4], strict=True):
         assert abs(sa.novelty - float(sb[0])) < 1e-3, (sa, sb)
-    return interleaved([ours, theirs, lambda: pm.score(pq)], reps)
+    wall = interleaved([ours, theirs, lambda: pm.score(pq)], reps)
+    # The work itself, robust to other processes' load: one thread each (BLAS / OpenMP), CPU time.
+    import faiss
+    from threadpoolctl import threadpool_limits
+
+    nthreads = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(1)
+    try:
+        with threadpool_limits(1, "blas"):
+            cpu = interleaved([ours, theirs], max(5, reps // 3), clock=time.thread_time)
+    finally:
+        faiss.omp_set_num_threads(nthreads)
+    wall[0]["cpu1_ms"], wall[1]["cpu1_ms"] = cpu[0]["p50_ms"], cpu[1]["p50_ms"]
+    return wall
 
 
-def interleaved(fns, reps: int) -> list[dict[str, float]]:
+def interleaved(fns, reps: int, clock=time.perf_counter) -> list[dict[str, float]]:
     """Time several functions in turn, round after round, so that load from other processes on a
     shared machine hits them alike; medians and p99 per function."""
     for f in fns:
@@ -218,9 +232,9 @@ def interleaved(fns, reps: int) -> list[dict[str, float]]:
     t: list[list[float]] = [[] for _ in fns]
     for _ in range(reps):
         for i, f in enumerate(fns):
-            t0 = time.perf_counter()
+            t0 = clock()
             f()
-            t[i].append(time.perf_counter() - t0)
+            t[i].append(clock() - t0)
     out = []
     for ti in t:
         a = np.array(ti) * 1e3
@@ -459,14 +473,17 @@ def main() -> int:
     RESULTS.write_text(json.dumps(res, indent=1))
 
     print()
+    print("scoring one frame (4 feature memories + pose; wall: 2 threads, medians; CPU: 1 thread, CPU time)")
     print(f"{'D':>4} {'items':>7} | {'ours ms':>8} {'faiss ms':>9} {'ratio':>6} {'goal':>5} | {'best ours':>9} "
-          f"{'best faiss':>10} | {'pose ms':>7} | {'reads MB':>8} {'bw bound ms':>11}")
+          f"{'best faiss':>10} | {'CPU ours':>8} {'CPU faiss':>9} | {'pose ms':>7} | {'reads MB':>8} "
+          f"{'bw bound ms':>11}")
     for r in res["scoring"]:
         ok = "ok" if r["ratio_vs_faiss"] <= 1.5 and (r["items"] != 10_000 or r["ours_ms"] <= 20) else "MISS"
         bound = f"{r['bandwidth_bound_ms']:>11.1f}" if r["bandwidth_bound_ms"] else f"{'(cached)':>11}"
         print(f"{r['dim']:>4} {r['items']:>7} | {r['ours_ms']:>8.2f} {r['faiss_flat_ms']:>9.2f} "
               f"{r['ratio_vs_faiss']:>6.2f} {ok:>5} | {r['ours_min_ms']:>9.2f} {r['faiss_min_ms']:>10.2f} | "
-              f"{r['pose_ms']:>7.2f} | {r['read_mb']:>8.0f} {bound}")
+              f"{r['ours_cpu1_ms']:>8.2f} {r['faiss_cpu1_ms']:>9.2f} | {r['pose_ms']:>7.2f} | {r['read_mb']:>8.0f} "
+              f"{bound}")
     print()
     print(f"{'update at ' + str(big) + ' items':<28} {'added':>5} {'ms/memory':>10} {'best':>7} {'1-thr CPU':>9} "
           f"{'merged':>7}")
