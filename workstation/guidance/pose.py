@@ -281,7 +281,7 @@ class PoseMemory:
             rows = PoseRows(st, sr, rp.get("origin", (0.0, 0.0, 0.0)))
             # rows.bin holds world coordinates (get() adds the origin back); load re-applies it
             pm.mem = KnnMemory.load(folder, rows, expect={"k": k, "loo": loo})
-            pm.mem.name = name
+            pm.mem.name, pm.mem.min_items = name, min_items
         elif (folder / "pending.npz").exists():
             with np.load(folder / "pending.npz") as z:
                 poses, groups = z["poses"], z["groups"]
