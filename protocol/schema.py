@@ -322,7 +322,7 @@ class _Gen:
                 f"{ind}        _c = {x}['h']",
                 f"{ind}        _d = {x}['data']",
                 f"{ind}    except KeyError:",
-                f"{ind}        pass",
+                f"{ind}        _a = None  # (assigned before the missing key: reset it)",
                 f"{ind}_e = None",
                 f"{ind}if _a == 'jpeg' and type(_d) is bytes:",
                 f"{ind}    for _f, _g in _types._JPEG_CACHE:  # jpeg_size's cache, without the call",

@@ -279,6 +279,18 @@ def test_images_must_be_jpegs_of_the_declared_size(jpeg):
     assert _code(_env(_hp_body(head_image=ok)), limits=Limits(max_image_side=60)).code == "image"
 
 
+def test_an_image_missing_a_key_is_refused_even_after_a_valid_one(jpeg):
+    """Regression (found by egoguide fuzz): a half-read image map must not borrow the previous image's
+    bytes, nor fail with anything but a FieldError."""
+    data = jpeg(64, 48)
+    ok = {"fmt": "jpeg", "w": 64, "h": 48, "data": data}
+    for missing in ("data", "h", "w"):
+        bad = {k: v for k, v in ok.items() if k != missing}
+        assert _code(_env(_hp_body(head_image=bad))).code == "field"
+        frame = {"index": 1, "t_ns": 1, "wrist_image": ok, "head_image": bad}
+        assert _code(_env(frame, "EdgeFrame")).code == "field"
+
+
 def test_jpeg_size_reads_progressive_exif_and_restart_marker_jpegs(jpeg):
     cv2 = pytest.importorskip("cv2")
     img = np.zeros((37, 53, 3), np.uint8)
