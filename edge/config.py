@@ -4,6 +4,7 @@ dataclasses. Unknown sections or keys are errors, so a typo never silently falls
 from __future__ import annotations
 
 import dataclasses
+import logging
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +20,8 @@ from egoguide.protocol.channels import (
 
 from .merge import MergeConfig
 from .webconfig import WebSection
+
+log = logging.getLogger(__name__)
 
 
 class ConfigError(ValueError):
@@ -141,10 +144,30 @@ SECTIONS = {"edge": EdgeSection, "camera": CameraSection, "encoder": EncoderSect
             "workstation": WorkstationSection, "merge": MergeConfig, "web": WebSection}
 
 
+def _legacy_merge(merge: Any, where: str) -> Any:
+    """``[merge] max_wait_ms`` (how long the edge once waited for the headset sample after a frame) is
+    replaced by the merge queue's ``merge_delay_ms``. 0 meant "never wait, lowest latency", which is
+    ``merge_delay_ms = 0`` now; any other value is covered by the delay. Accepted, with a warning."""
+    if not isinstance(merge, dict) or "max_wait_ms" not in merge:
+        return merge
+    merge = dict(merge)
+    v = merge.pop("max_wait_ms")
+    if v == 0 and not isinstance(v, bool) and "merge_delay_ms" not in merge:
+        merge["merge_delay_ms"] = 0.0
+        log.warning("%s[merge] max_wait_ms is obsolete: max_wait_ms = 0 read as merge_delay_ms = 0 (merge at once)",
+                    where)
+    else:
+        log.warning("%s[merge] max_wait_ms is obsolete and ignored: frames wait up to merge_delay_ms "
+                    "(default 60) for the headset sample and head image after them", where)
+    return merge
+
+
 def config_from_dict(d: dict[str, Any], source: str = "") -> EdgeConfig:
     unknown = sorted(set(d) - set(SECTIONS))
     if unknown:
         raise ConfigError(f"unknown section(s) {', '.join(unknown)}; known: {', '.join(SECTIONS)}")
+    if "merge" in d:
+        d = {**d, "merge": _legacy_merge(d["merge"], f"{source}: " if source else "")}
     parts = {name: _fill(cls, d.get(name, {}), name) for name, cls in SECTIONS.items()}
     return EdgeConfig(**parts, source=source).check()
 

@@ -12,9 +12,18 @@ For a frame captured at ``t`` (edge clock):
 4. The head image nearest in time within ``head_image_window_ms``; images are never interpolated.
 5. The gripper width interpolated at ``t`` from the encoder's ring buffer.
 
-Every absent piece sets its ``Missing`` bit; nothing is dropped silently. Since the sample after
-``t`` is still on its way when the frame is captured, ``wait_for_headset`` waits (at most
-``max_wait_ms``) for it, returning early once it is in or cannot come any more.
+Every absent piece sets its ``Missing`` bit; nothing is dropped silently.
+
+When to merge: what a frame pairs with arrives *after* the frame. The headset sample after ``t`` is a
+network trip away, and a head image much more: the WebXR page's images reach the edge 20-50 ms after
+their capture (camera pipeline, JPEG in the page, WebSocket, Wi-Fi). So the edge pipelines: a captured
+frame (already JPEG-encoded) waits in a short queue and is merged once ``merge_delay_ms`` has passed
+since ``t``, or earlier, with ``early_release``, as soon as ``Merger.ready`` says everything it can pair
+with is in: the headset sample after ``t`` and the head image nearest ``t`` (one at or after ``t``
+has arrived, or the one before is nearer than any later one can be), or those streams have stopped.
+The delay bounds how late a sample or image may arrive and still count; the pairing windows (20 ms)
+keep their meaning. The queue keeps capture order, so the stream's order and rate do not change;
+only its latency grows, by at most the delay (service.py runs the queue).
 """
 
 from __future__ import annotations
@@ -31,23 +40,35 @@ from ..hw.geometry import interpolate_pose
 from ..hw.ringbuffer import TimeRing
 
 Sample = tuple[int, HeadsetPacket]
+IMAGE_STREAM_STALE_NS = 500_000_000  # no head image taken within this long: the image stream has stopped
 
 
 @dataclass
 class MergeConfig:
     pair_window_ms: float = 20.0
     head_image_window_ms: float = 20.0
-    max_wait_ms: float = 12.0  # 0: never wait (lowest latency, pairing error up to a headset period)
+    # A frame is merged at most this long after its time, so head samples and images that arrive up to
+    # this late still pair with it (the page's head images take 20-50 ms). 0: merge at once (lowest
+    # latency; the pairing error grows to a headset period and most page images are missed).
+    merge_delay_ms: float = 60.0
+    early_release: bool = True  # merge before the delay once the sample after and the nearest image are in
+    max_queue: int = 16  # frames waiting to be merged; when full the oldest is merged at once (counted)
     interp_max_gap_ms: float = 50.0
     max_extrapolation_ms: float = 20.0
     state_hold_s: float = 2.0  # keep the last recording state/task this long while the headset is silent
 
     def __post_init__(self) -> None:
-        for k in ("pair_window_ms", "head_image_window_ms", "max_wait_ms", "interp_max_gap_ms",
+        for k in ("pair_window_ms", "head_image_window_ms", "merge_delay_ms", "interp_max_gap_ms",
                   "max_extrapolation_ms", "state_hold_s"):
             v = getattr(self, k)
-            if not isinstance(v, (int, float)) or v < 0 or v != v:
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0 or v != v:
                 raise ValueError(f"merge.{k} must be a non-negative number, not {v!r}")
+        if self.merge_delay_ms > 1000:
+            raise ValueError(f"merge.merge_delay_ms must be at most 1000 (ms), not {self.merge_delay_ms!r}")
+        if not isinstance(self.early_release, bool):
+            raise ValueError(f"merge.early_release must be true or false, not {self.early_release!r}")
+        if not isinstance(self.max_queue, int) or isinstance(self.max_queue, bool) or not 1 <= self.max_queue <= 1024:
+            raise ValueError(f"merge.max_queue must be 1..1024, not {self.max_queue!r}")
 
 
 @dataclass(frozen=True)
@@ -131,7 +152,7 @@ class Merger:
         self.headset = headset
         self.gripper = gripper
         self.counts = {"paired": 0, "unpaired": 0, "interpolated": 0, "extrapolated": 0, "nearest": 0,
-                       "waited": 0, "wait_timeouts": 0, "no_wait": 0}
+                       "head_image": 0}
         self._last_state: tuple[int, HeadsetPacket] | None = None
 
     # -- which headset stream --------------------------------------------------------------------
@@ -154,44 +175,70 @@ class Merger:
     def _to_local(self, t: int, native: bool) -> int:
         return self.headset.to_local(t) if native else t
 
-    # -- waiting ---------------------------------------------------------------------------------
-    def wait_for_headset(self, t_ns: int, deadline_ns: int | None = None) -> None:
-        """Block until the headset sample after ``t_ns`` has arrived, the deadline passed, or it is
-        clear none is coming (the headset is silent, or the expected arrival is past)."""
-        if self.headset is None or self.cfg.max_wait_ms <= 0:
-            return
-        now = time.monotonic_ns()
+    # -- when a frame can be merged -----------------------------------------------------------------
+    def ready(self, t_ns: int, now: int | None = None) -> bool:
+        """Whether everything a frame at ``t_ns`` can pair with is in: the headset sample after it (or
+        the headset is silent) and, on the protocol stream, the head image nearest to it (or images
+        have stopped). Waiting longer than this cannot change the frame, only delay it."""
+        h = self.headset
+        if h is None:
+            return True
+        now = time.monotonic_ns() if now is None else now
         src = self._source(now)
         if src is None:
-            return
+            return True
         ring, native = src
         t_remote = self._to_remote(t_ns, native)
         latest = ring.latest()
-        if t_remote is None or latest is None or latest[0] >= t_remote:
-            return
-        if now - self._to_local(latest[0], native) > self.cfg.interp_max_gap_ms * 1e6 + 50e6:
-            return  # the headset is silent: nothing to wait for
-        limit = t_ns + int(self.cfg.max_wait_ms * 1e6)
-        if native:
-            period = self.headset.sample_period_ns()
-            # The next sample is due one period after the latest, plus its usual network time.
-            expect = self._to_local(latest[0] + period, True) + self.headset.arrival_latency_ns(0.5) + 1_000_000
-            if t_remote - latest[0] <= period // 2:
-                # The latest sample is the nearest one whatever comes next: waiting would only turn a
-                # short extrapolation into an interpolation, so do it only if the next one is due soon.
-                if expect > limit:
-                    self.counts["no_wait"] += 1
-                    return
-                limit = min(limit, max(expect + 2_000_000, now))
-            # Otherwise the next sample will be nearer than the latest: wait for it (up to the limit).
-        if deadline_ns is not None:
-            limit = min(limit, deadline_ns)
-        left = (limit - now) / 1e9
-        if left <= 0:
-            return
-        self.counts["waited"] += 1
-        if not ring.wait_for(lambda: (ring.latest_time_unlocked() or 0) >= t_remote, left):
-            self.counts["wait_timeouts"] += 1
+        if t_remote is None or latest is None:
+            return True  # no headset heard yet (or since a clock jump): nothing is coming to wait for
+        if now - self._to_local(latest[0], native) > self._silent_ns:
+            return True  # the headset is silent (taken off, out of range): neither samples nor images coming
+        if latest[0] < t_remote:
+            return False  # the sample after the frame is still on its way
+        return not native or self._image_ready(t_remote, now)
+
+    def _image_ready(self, t_remote: int, now: int) -> bool:
+        imgs = self.headset.images
+        before, after = imgs.bracket(t_remote)
+        if after is not None or before is None:
+            return True  # an image at or after t is in (the nearest is known), or there are no images
+        if now - self.headset.to_local(before[0]) > IMAGE_STREAM_STALE_NS:
+            return True  # images have stopped (camera refused or off): none is coming
+        gap = self._image_gap_ns()
+        d = t_remote - before[0]
+        # The next image comes at least ``gap`` after this one; if that cannot be nearer, this is it.
+        return gap is not None and 2 * d <= gap and d <= self.cfg.head_image_window_ms * 1e6
+
+    def _image_gap_ns(self) -> int | None:
+        """A lower bound on the spacing of head images: 80 % of the smallest recent gap."""
+        pts = self.headset.images.snapshot()[-9:]
+        gaps = [b[0] - a[0] for a, b in zip(pts, pts[1:], strict=False)]
+        return int(0.8 * min(gaps)) if gaps else None
+
+    def wait_ready(self, t_ns: int, deadline_ns: int) -> bool:
+        """Block until ``ready(t_ns)`` or the deadline (monotonic ns); True if ready. Wakes on every
+        headset packet (the source ring's condition), not by polling."""
+        h = self.headset
+        while True:
+            now = time.monotonic_ns()
+            src = self._source(now)
+            ring = src[0] if src is not None else (h.samples if h is not None else None)
+            v = ring.version if ring is not None else 0
+            vi = h.images.version if h is not None else 0
+            if self.ready(t_ns, now):
+                return True
+            left = (deadline_ns - now) / 1e9
+            if left <= 0 or ring is None:
+                return False
+            if ring.wait_for(lambda r=ring, v=v: r.version != v, left) and h.images.version == vi:
+                # A packet's image is stored just after its sample: give the link thread a moment.
+                time.sleep(0.0005)
+
+    @property
+    def _silent_ns(self) -> float:
+        """No sample for this long (edge clock): the headset counts as silent, nothing to wait for."""
+        return self.cfg.interp_max_gap_ms * 1e6 + 50e6
 
     # -- merging ---------------------------------------------------------------------------------
     def merge(self, index: int, t_ns: int, wrist_image: Image | None) -> EdgeFrame:
@@ -232,6 +279,7 @@ class Merger:
             if h is not None and native and t_remote is not None else None
         if img is not None:
             kw.update(head_image=img[1], head_image_t_ns=self._to_local(img[0], native))
+            self.counts["head_image"] += 1
         else:
             missing |= Missing.HEAD_IMAGE
         # the gripper

@@ -146,3 +146,55 @@ def test_exumi_stream_pairs_on_receive_time_without_clock_sync():
     finally:
         emu.stop()
         link.stop()
+
+
+def test_a_frame_is_ready_once_the_sample_after_it_and_its_nearest_image_are_in(jpeg):
+    """Merger.ready, the early-release test of the merge queue, on a real headset link over UDP."""
+    import time
+
+    from egoguide.edge.merge import Merger
+    from egoguide.hw.headset import HeadsetLink, HeadsetLinkConfig
+    from egoguide.protocol import Image, Pose
+    from egoguide.protocol.transport import open_transport
+
+    link = HeadsetLink(HeadsetLinkConfig(bind=("127.0.0.1", 0), exumi_bind=None)).start()
+    tx = open_transport(f"udp://127.0.0.1:{link.local_addr[1]}", sender="hs", clock="headset")
+    img = Image(jpeg(32, 32), 32, 32)
+
+    def send(t, with_image=False):
+        """A packet stamped t, sent no sooner than t (the headset clock is the edge's here, so the link's
+        one-way clock estimate is within the loopback latency)."""
+        while time.monotonic_ns() < t:
+            time.sleep(0.0005)
+        n = link.stats.packets
+        tx.send(HeadsetPacket(t_ns=t, head=Pose(), wrist=Pose(), head_image=img if with_image else None,
+                              head_image_t_ns=t if with_image else None))
+        end = time.monotonic() + 2
+        while link.stats.packets == n and time.monotonic() < end:
+            time.sleep(0.0005)
+        assert link.stats.packets == n + 1
+
+    try:
+        # a wide gap limit, so a stalled test machine does not make the headset look silent
+        m = Merger(MergeConfig(interp_max_gap_ms=300), link, None)
+        assert m.ready(time.monotonic_ns())  # nothing heard yet: nothing to wait for
+        base = time.monotonic_ns()
+        for k in range(11):  # samples every 5 ms, images every 20 ms (at +0, +20, +40)
+            send(base + k * 5 * MS, k % 4 == 0)
+        t = base + 52 * MS
+        assert not m.ready(t)  # the sample after the frame is still to come
+        assert m.ready(base + 41 * MS)  # the sample after it is in; the image at +40 is nearer than any later one
+        send(base + 55 * MS)
+        assert not m.ready(t)  # the newest image is 12 ms off; the next (due at +60) may be nearer
+        send(base + 59 * MS, True)
+        assert m.ready(t)
+        f = m.merge(0, t, None)
+        assert abs(f.head_image_t_ns - (base + 59 * MS)) < MS  # the nearest image, which came after the frame
+        # a headset that has gone silent is not waited for
+        t = time.monotonic_ns() + 5 * MS
+        assert not m.ready(t)
+        time.sleep(0.4)
+        assert m.ready(t)
+    finally:
+        tx.close()
+        link.stop()

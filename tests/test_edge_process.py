@@ -54,6 +54,9 @@ def test_example_config_loads_and_documents_every_key():
     ("[camera]\nresize = '320by240'\n", "WxH"),
     ("[headset]\nbind = 'nowhere'\n", "HOST:PORT"),
     ("[merge]\npair_window_ms = -1\n", "non-negative"),
+    ("[merge]\nmerge_delay_ms = 5000\n", "at most 1000"),
+    ("[merge]\nmax_queue = 0\n", "1..1024"),
+    ("[merge]\nearly_release = 'yes'\n", "must be bool"),
     ("not toml [", "not valid TOML"),
 ])
 def test_config_errors_are_clear(tmp_path, body, msg):
@@ -61,6 +64,17 @@ def test_config_errors_are_clear(tmp_path, body, msg):
     p.write_text(body)
     with pytest.raises(ConfigError, match=msg):
         load_config(p)
+
+
+def test_the_obsolete_max_wait_ms_is_read_with_a_warning(tmp_path, caplog):
+    p = tmp_path / "edge.toml"
+    p.write_text("[merge]\nmax_wait_ms = 0.0\n")  # "never wait": merge at once, as before
+    assert load_config(p).merge.merge_delay_ms == 0.0
+    assert "max_wait_ms is obsolete" in caplog.text
+    p.write_text("[merge]\nmax_wait_ms = 12.0\n")  # the merge delay covers what it waited for
+    assert load_config(p).merge.merge_delay_ms == 60.0
+    p.write_text("[merge]\nmax_wait_ms = 0.0\nmerge_delay_ms = 30.0\n")
+    assert load_config(p).merge.merge_delay_ms == 30.0
 
 
 def test_edge_run_with_a_bad_config_exits_2(tmp_path):
@@ -146,9 +160,12 @@ url = "udp://127.0.0.1:{ws}?bind=127.0.0.1:{ctrl}"
 def test_emulated_rig_streams_frames_a_listener_decodes(tmp_path):
     (ws,) = free_ports(1)
     listener = open_transport(f"udp://?bind=127.0.0.1:{ws}")
+    # Head images at 36 Hz (every other packet): a frame's nearest image is often the one after it, which
+    # the default merge delay waits for (merged at once, about a fifth of the frames had none).
     rig = subprocess.Popen(EGO + ["emulate", "rig", "--ports", "auto", "--dir", str(tmp_path / "rig"),
                                   "--workstation", f"127.0.0.1:{ws}", "--camera",
-                                  "synthetic://?width=320&height=240&fps=20", "--recording", "on"],
+                                  "synthetic://?width=320&height=240&fps=20", "--recording", "on",
+                                  "--headset-args", "--head-image-hz 36"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         frames: list[EdgeFrame] = []
@@ -164,6 +181,11 @@ def test_emulated_rig_streams_frames_a_listener_decodes(tmp_path):
                 status.append(r.msg)
         good = [f for f in frames if f.missing == 0]
         assert len(good) >= 20, [Missing(f.missing).names() for f in frames[-5:]]
+        synced = [f for f in frames if not f.missing & Missing.CLOCK_UNSYNCED]
+        with_img = [f for f in synced if f.head_image is not None]
+        assert len(with_img) >= 0.9 * len(synced), [Missing(f.missing).names() for f in synced]
+        assert all(abs(f.head_image_t_ns - f.t_ns) <= 20e6 for f in with_img)
+        assert [f.index for f in frames] == sorted(f.index for f in frames)
         f = good[-1]
         assert f.wrist_image.width == 320 and f.head_image is not None and f.recording
         assert 0.0 <= f.gripper_width_m <= 0.09 and f.task == "pick and place"

@@ -6,6 +6,7 @@ the stream running with the right Missing bits."""
 from __future__ import annotations
 
 import io
+import math
 import os
 import socket
 import threading
@@ -18,7 +19,15 @@ from egoguide.edge.service import EdgeService
 from egoguide.hw.headset import HeadsetEmulator, HeadsetEmulatorConfig
 from egoguide.hw.rotary import EncoderMotion, GripperCalibration
 from egoguide.hw.rotary.i2c_emulator import EmulatedAS5600, emulated_i2c_bus, remove_emulated_i2c_bus
-from egoguide.protocol import DeviceStatus, EdgeFrame, Guidance, Missing, RecorderEvent, TimeSyncReply
+from egoguide.protocol import (
+    DeviceStatus,
+    EdgeFrame,
+    Guidance,
+    Missing,
+    RecorderEvent,
+    TimeSyncReply,
+    TimeSyncRequest,
+)
 from egoguide.protocol.clocksync import TimeSyncClient
 from egoguide.protocol.transport import open_transport
 
@@ -147,9 +156,26 @@ def test_device_status_at_the_configured_rate(rig):
     assert wait_until(lambda: len(rig.status) >= n + 2, 2.0)
     st = rig.status[-1]
     names = {d.name: d for d in st.devices}
-    assert set(names) == {"camera", "encoder", "headset", "uplink"}
+    assert set(names) == {"camera", "encoder", "headset", "merge", "uplink"}
     assert names["camera"].state == "ok" and names["encoder"].state == "ok" and names["headset"].state == "ok"
     assert names["encoder"].rate_hz >= 100 and st.frames_sent > 0 and "frames sent" in st.status
+    merge = names["merge"]  # the merge queue: its output rate, no frame merged early
+    assert merge.state == "ok" and merge.drops == 0 and 15 <= merge.rate_hz <= 25
+    assert merge.backend.startswith("delay 60 ms, early release")
+    assert "merge" not in st.status  # STATUS= names the queue only when it is in trouble
+
+
+def test_the_merge_delay_keeps_the_rate_and_the_order(rig):
+    t0 = time.monotonic_ns()
+    fs = rig.frames_after(t0, 30)
+    idx = [f.index for f in fs]
+    assert idx == list(range(idx[0], idx[0] + len(idx)))  # nothing lost or reordered by the queue
+    assert all(b.t_ns > a.t_ns for a, b in zip(fs, fs[1:], strict=False))
+    gaps = sorted((b.t_ns - a.t_ns) / 1e6 for a, b in zip(fs, fs[1:], strict=False))
+    assert 45 < gaps[len(gaps) // 2] < 55  # still the camera's 20 Hz
+    qs = rig.edge.queue_stats
+    # The emulator's samples and images arrive within a few ms: most frames go before the full delay.
+    assert qs["early"] > qs["due"] and qs["overflow"] == 0
 
 
 def test_camera_unplugged_and_back(rig):
@@ -286,3 +312,176 @@ def test_with_a_key_links_are_authenticated_and_forgeries_counted(tmp_path):
         assert wait_until(lambda: any(d.name == "headset" and d.errors >= 10 for d in r.status[-1].devices))
     finally:
         r.close()
+
+
+# -- the merge queue -------------------------------------------------------------------------------
+class LateImageHeadset:
+    """A headset over real UDP whose poses arrive at once (72 Hz) but whose head images arrive
+    ``image_delay_ms`` after their capture (30 Hz), as the Quest page's do: each image rides in a
+    later packet with its own capture time. Same clock as the edge; answers clock sync."""
+
+    def __init__(self, edge_port, port, jpeg_bytes, image_delay_ms=40.0):
+        from egoguide.protocol import Image
+
+        self.t = open_transport(f"udp://127.0.0.1:{edge_port}?bind=127.0.0.1:{port}", sender="late-hs",
+                                clock="headset")
+        self.image = Image(jpeg_bytes, 160, 120)
+        self.delay_ns = int(image_delay_ms * 1e6)
+        self.captured: list[int] = []  # image capture times
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=f, daemon=True) for f in (self._send, self._sync)]
+        for th in self._threads:
+            th.start()
+
+    def _send(self):
+        from egoguide.protocol import HeadsetPacket, Pose
+
+        head, wrist = Pose((0.0, 1.6, 0.0)), Pose((0.3, 0.9, -0.4))
+        period, img_period = 1e9 / 72, 1e9 / 30
+        t0 = time.monotonic_ns()
+        k, j, pending = 0, 0, []
+        while not self._stop.is_set():
+            now = time.monotonic_ns()
+            while t0 + j * img_period <= now:  # an image taken (on the camera's own 30 Hz grid) ...
+                pending.append(int(t0 + j * img_period))
+                self.captured.append(pending[-1])
+                j += 1
+            while pending and now - pending[0] >= self.delay_ns:  # ... reaches the edge this much later
+                self.t.send(HeadsetPacket(t_ns=time.monotonic_ns(), head=head, wrist=wrist, head_image=self.image,
+                                          head_image_t_ns=pending.pop(0)))
+            if now >= t0 + k * period:
+                self.t.send(HeadsetPacket(t_ns=now, head=head, wrist=wrist))
+                k += 1
+            nxt = min(t0 + k * period, t0 + j * img_period, pending[0] + self.delay_ns if pending else math.inf)
+            self._stop.wait(max(0.0, (nxt - time.monotonic_ns()) / 1e9))
+
+    def _sync(self):
+        from egoguide.protocol.clocksync import make_reply
+
+        while not self._stop.is_set():
+            r = self.t.recv(timeout=0.05)
+            if r is not None and isinstance(r.msg, TimeSyncRequest):
+                self.t.send(make_reply(r.msg, r.recv_t_ns, time.monotonic_ns()), addr=r.addr)
+
+    def close(self):
+        self._stop.set()
+        for th in self._threads:
+            th.join(timeout=2)
+        self.t.close()
+
+
+def small_edge(merge=None, edge=None):
+    hs, guid, ctrl, ws = free_ports(4)
+    cfg = config_from_dict({
+        "edge": {"sender": "edge-q", "status_interval_s": 0.3, **(edge or {})},
+        "camera": {"device": "synthetic://?width=160&height=120&fps=20"},
+        "encoder": {"device": ""},
+        "headset": {"bind": f"127.0.0.1:{hs}", "exumi_bind": "", "guidance_port": guid},
+        "workstation": {"url": f"udp://127.0.0.1:{ws}?bind=127.0.0.1:{ctrl}"},
+        "merge": merge or {},
+    })
+    return cfg, (hs, guid, ctrl, ws)
+
+
+@pytest.mark.parametrize("delay_ms", [None, 0.0])
+def test_a_head_image_that_arrives_40_ms_after_capture_is_paired(jpeg, delay_ms):
+    """The default merge delay (60 ms) waits for it; merging at once (0) misses nearly all of them."""
+    cfg, (hs, guid, ctrl, ws) = small_edge({} if delay_ms is None else {"merge_delay_ms": delay_ms})
+    headset = LateImageHeadset(hs, guid, jpeg(160, 120))
+    listener = open_transport(f"udp://127.0.0.1:{ctrl}?bind=127.0.0.1:{ws}", sender="ws", clock="ws")
+    edge = EdgeService(cfg).start()
+    try:
+        assert wait_until(lambda: edge.headset.clock_synced and len(edge.headset.images) >= 3, 5.0)
+        frames = []
+        while len(frames) < 30:
+            frames.append(edge.step())
+        got = [r.msg for r in listener.drain(0.3) if isinstance(r.msg, EdgeFrame)]
+        assert [f.index for f in got] == [f.index for f in frames]  # what step() returned is what was sent
+        with_img = [f for f in frames if f.head_image is not None]
+        if delay_ms is None:
+            # 30 Hz images: the nearest one is at most 17 ms away, in by 57 ms after the frame
+            assert len(with_img) >= 27, names(frames)
+            assert all(abs(f.head_image_t_ns - f.t_ns) <= 20e6 for f in with_img)  # the window is still 20 ms
+            # the nearest one, after the frame or before it (a stalled sender thread may cost one)
+            # (capture times come back through the clock estimate: equal within a fraction of a ms)
+            nearest = [f for f in with_img
+                       if abs(f.head_image_t_ns - min(headset.captured, key=lambda c: abs(c - f.t_ns))) < 2e6]
+            assert len(nearest) >= len(with_img) - 3
+            assert any(f.head_image_t_ns > f.t_ns for f in nearest)
+            assert all(not f.missing & Missing.HEAD_POSE for f in frames)
+        else:
+            assert len(with_img) <= 3, [(f.head_image_t_ns - f.t_ns) / 1e6 for f in with_img]
+            assert all(f.missing & Missing.HEAD_IMAGE for f in frames if f.head_image is None)
+    finally:
+        edge.close()
+        headset.close()
+        listener.close()
+
+
+def test_a_full_merge_queue_merges_early_counts_and_flags_it_and_drops_nothing():
+    # a 300 ms delay with room for one frame: each new frame pushes the previous one out early
+    cfg, (hs, guid, ctrl, ws) = small_edge({"merge_delay_ms": 300.0, "early_release": False, "max_queue": 1})
+    listener = open_transport(f"udp://127.0.0.1:{ctrl}?bind=127.0.0.1:{ws}", sender="ws", clock="ws")
+    edge = EdgeService(cfg).start()
+    try:
+        frames = [edge.step() for _ in range(12)]
+        assert [f.index for f in frames] == list(range(12))
+        assert all(b.t_ns > a.t_ns for a, b in zip(frames, frames[1:], strict=False))
+        qs = edge.queue_stats
+        assert qs["overflow"] == 12 and qs["due"] == 0  # each one merged when the next came, none lost
+        (merge,) = [d for d in edge.devices() if d.name == "merge"]
+        assert merge.state == "degraded" and merge.drops == 12 and "queue full" in merge.last_error
+        assert "merge degraded" in edge.status_line()
+        assert edge.errors.get("merge_queue") == 12
+        assert len(edge.queue) == 1
+    finally:
+        edge.close()  # sends the frame still queued
+    try:
+        got = [r.msg for r in listener.drain(0.3) if isinstance(r.msg, EdgeFrame)]
+        assert [f.index for f in got] == list(range(13)) and edge.queue_stats["flushed"] == 1
+        assert edge.frames_sent == 13
+    finally:
+        listener.close()
+
+
+def test_without_early_release_every_frame_waits_the_full_delay():
+    cfg, (hs, guid, ctrl, ws) = small_edge({"merge_delay_ms": 80.0, "early_release": False})
+    edge = EdgeService(cfg).start()
+    try:
+        frames = [edge.step() for _ in range(8)]
+        assert [f.index for f in frames] == list(range(8))
+        assert edge.queue_stats["due"] == 8 and edge.queue_stats["early"] == 0
+        assert all(x >= 80.0 for x in edge.metrics["latency_ms"])  # sent no sooner than t + delay
+        assert len(edge.queue) <= 3  # the frames captured meanwhile wait their turn
+    finally:
+        edge.close()
+
+
+def test_a_task_list_sent_before_any_headset_is_known_reaches_it_when_it_appears(tmp_path):
+    from egoguide.protocol import TaskList
+
+    cfg, (hs, guid, ctrl, ws) = small_edge()
+    wsock = open_transport(f"udp://127.0.0.1:{ctrl}?bind=127.0.0.1:{ws}", sender="ws", clock="ws")
+    edge = EdgeService(cfg).start()
+    out = io.StringIO()
+    emu = None
+    try:
+        wsock.send(TaskList(tasks=["pour", "wipe"], current="wipe"))
+        assert wait_until(lambda: edge.forwarded["TaskList"] == 1)
+        assert edge.headset.headset_addr is None and edge.task_list.current == "wipe"
+        time.sleep(0.3)
+        emu = HeadsetEmulator(HeadsetEmulatorConfig(edge=("127.0.0.1", hs), bind=("127.0.0.1", guid)), out=out).start()
+        assert wait_until(lambda: emu.stats.task_lists == 1, 3.0)
+        assert "tasks pour, wipe (current: wipe)" in out.getvalue()
+        time.sleep(0.5)
+        assert emu.stats.task_lists == 1  # once, not at every turn of the control loop
+        # a newer list goes straight to the known headset, and replaces the cached one
+        wsock.send(TaskList(tasks=["stack"], current="stack"))
+        assert wait_until(lambda: emu.stats.task_lists == 2, 3.0)
+        time.sleep(0.3)
+        assert emu.stats.task_lists == 2 and edge.task_list.tasks == ["stack"]
+    finally:
+        if emu is not None:
+            emu.stop()
+        edge.close()
+        wsock.close()

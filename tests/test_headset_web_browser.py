@@ -53,9 +53,9 @@ def motion(s: float) -> tuple[Pose, Pose]:
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
-    # Head images reach the edge 20-50 ms after their capture (camera, JPEG, socket) while the edge merges
-    # a frame ~15 ms after its own; a 60 ms window lets each frame take the newest image (docs/headset-quest.md).
-    r = WebRig(tmp_path_factory.mktemp("webpage"), merge={"head_image_window_ms": 60.0, "state_hold_s": 0.5})
+    # The default merge config: head images reach the edge 20-50 ms after their capture (camera, JPEG,
+    # socket) and the edge's merge delay (60 ms) waits for them; the pairing window stays 20 ms.
+    r = WebRig(tmp_path_factory.mktemp("webpage"), merge={"state_hold_s": 0.5})
     yield r
     r.close()
 
@@ -126,14 +126,18 @@ def test_the_page_streams_poses_camera_and_recording_through_the_edge(context, r
         assert abs(np.dot(f.wrist_pose.orientation, wrist.orientation)) > 1 - 1e-4
         assert abs(f.pairing_error_ns) <= 20_000_000 and abs(f.clock_offset_ns - truth) < unc + 3_000_000
 
-    # head images: Chromium's fake camera, 640x480 JPEGs made in the page
+    # head images: Chromium's fake camera, 640x480 JPEGs made in the page, at the default merge config
     with_img = rig.frames_after(now, 10, pred=lambda f: f.head_image is not None)
     img = with_img[-1].head_image
     assert (img.width, img.height) == (640, 480) and img.data[:2] == b"\xff\xd8"
     pixels = cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_COLOR)
     assert pixels.shape == (480, 640, 3) and pixels.std() > 5  # a real picture, not a blank
-    assert all(abs(f.head_image_t_ns - f.t_ns) <= 60_000_000 for f in with_img)
+    assert all(abs(f.head_image_t_ns - f.t_ns) <= 20_000_000 for f in with_img)  # within the 20 ms window
     assert rig.web.transport.image_times  # they came over the socket
+    # once images flow, (nearly) every frame has one: the merge delay waits for the page's late images
+    t_img = time.monotonic_ns()
+    later = rig.frames_after(t_img, 20)
+    assert sum(1 for f in later if f.head_image is not None) >= 16, [Missing(f.missing).names() for f in later]
 
     # the controller's buttons: A marks a partial start, the trigger starts and stops recording
     assert not any(f.recording for f in rig.frames_after(now, 3))
