@@ -15,6 +15,8 @@ Figures (benchmarks/results/policy.json):
   size and at 224 x 224, p50 / p99 over interleaved calls (the three policies take turns, so machine
   noise hits them alike). GERP is also timed with its two flows run apart (no stacked expert), to show
   what the stacking buys. Goal at the simulated size: GERP p99 <= 50 ms and <= 1.6 x Wrist-Only.
+- ``gate``: not speed — the gate test's training run with both composed-loss estimates (``sample``, the
+  default, and ``one_step``), α and errors where only one view informs (the README's table).
 
 Models are randomly initialised: speed does not depend on the weights. One intra-op thread by default
 (``--threads``): on a shared 2-core machine more threads only wait on each other.
@@ -159,11 +161,64 @@ def bench_latency(size: int, iters: int) -> dict[str, Any]:
     return out
 
 
+GATE = "synthetic:gate?length=28&size=16&rotate=0&start=fixed&dwell=10"
+
+
+def bench_gate() -> dict[str, Any]:
+    """The gate test's data set, trained as the test trains it, with both composed-loss estimates: α and
+    the chunk errors (normalised units) on held-out episodes, during the lead-in where only one camera
+    sees the target. Not a speed figure: what the README's table comes from."""
+    from torch.utils.data import default_collate
+
+    from egoguide.workstation.policy.checkpoint import load_model
+    from egoguide.workstation.policy.models.policy import masked_mse
+
+    def cfg(steps: int, **kw) -> PolicyConfig:
+        return PolicyConfig(
+            data=DataConfig(image_size=16, augment=False, num_workers=0, val_fraction=0.0),
+            model=ModelConfig(conv_channels=(8, 16), head_channels=(8, 16), conv_refine=True, keypoints=16,
+                              feature_dim=32, hidden=64, blocks=2, state_hidden=32, task_dim=8, time_dim=32,
+                              gate_hidden=32, noise_samples=4),
+            train=TrainConfig(steps=steps, batch_size=32, lr=2e-3, log_every=50, ema_decay=0.99, warmup_frac=0.03,
+                              weight_decay=0.0, save_every=steps, val_every=steps, **kw))
+
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        base = Path(tmp) / "base"
+        Trainer("base", f"{GATE}&episodes=128", base, cfg(300), progress=False).fit()
+        src = open_source(f"{GATE}&episodes=32&seed=99")
+        for est in ("sample", "one_step"):
+            c = cfg(400, act_warmup_frac=0.25, act_ramp_frac=0.15, gate_lr_scale=5.0)
+            c.model.composed_estimate = est
+            Trainer("gerp", f"{GATE}&episodes=128", Path(tmp) / est, c, base=str(base), progress=False).fit()
+            model, _, _ = load_model(Path(tmp) / est)
+            ds = PolicyDataset(src, load_frames(src, src.episodes()), model.dcfg, model.tasks, ("wrist", "head"),
+                               train=False)
+            b = default_collate(ds.__getitems__(list(range(len(ds)))))
+            g = torch.Generator().manual_seed(0)
+            n = len(ds)
+            with torch.inference_mode():
+                r = model.sample(b, torch.randn(n, 16, 10, generator=g), torch.randn(n, 16, 10, generator=g))
+            target = model.action_norm(b["actions"])
+            ego = b["episode"].numpy() % 2 == 1
+            lead = b["frame"].numpy() < 9
+            alpha = r["alpha"].flatten().numpy()
+            row: dict[str, Any] = {}
+            for name, sel in (("wrist_informs", lead & ~ego), ("ego_informs", lead & ego)):
+                m = torch.from_numpy(sel)
+                row[name] = {"alpha": float(alpha[sel].mean()),
+                             **{f"{k}_mse": float(masked_mse(r[k][m], target[m], b["action_mask"][m]))
+                                for k in ("base", "residual", "fused")}}
+            out[est] = row
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--sim-size", type=int, default=96)
+    ap.add_argument("--skip-gate", action="store_true", help="leave out the gate-calibration study (a minute)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
@@ -176,6 +231,8 @@ def main() -> int:
         "train_e2e": bench_train_e2e(args.sim_size, steps),
         "latency": [bench_latency(args.sim_size, iters), bench_latency(224, iters // 2)],
     }
+    if not args.skip_gate:
+        res["gate"] = bench_gate()
     res["machine"]["loadavg_at_end"] = os.getloadavg()
     sim = res["latency"][0]
     res["goals"] = {"gerp_p99_ms_at_sim_size": sim["gerp"]["p99_ms"], "gerp_p99_le_50ms": sim["gerp"]["p99_ms"] <= 50,
@@ -211,6 +268,13 @@ def main() -> int:
     g = res["goals"]
     print(f"\ngoal (sim size): GERP p99 {g['gerp_p99_ms_at_sim_size']:.1f} ms <= 50 ms: {g['gerp_p99_le_50ms']}; "
           f"GERP/Wrist-Only p99 {g['gerp_over_base_p99']:.2f} <= 1.6: {g['gerp_le_1.6x_base']}")
+    if "gate" in res:
+        print("\ngate on the gate data set, lead-in frames of held-out episodes (errors: normalised MSE):")
+        print(f"  {'composed estimate':18s} {'where':14s} {'alpha':>6s} {'fused':>7s} {'base':>7s} {'branch':>7s}")
+        for est, row in res["gate"].items():
+            for where, v in row.items():
+                print(f"  {est:18s} {where:14s} {v['alpha']:6.2f} {v['fused_mse']:7.3f} {v['base_mse']:7.3f} "
+                      f"{v['residual_mse']:7.3f}")
     print(f"wrote {RESULTS}")
     return 0
 

@@ -57,6 +57,11 @@ def test_head_state_is_the_wrist_in_the_head_frame(rng):
     sw = A.wrist_state(tw, np.array([0.03, 0.04]))
     assert sw.shape == (A.wrist_state_dim(2),)
     np.testing.assert_allclose(sw[18:27], A.pose9(np.linalg.inv(tw[1]) @ tw[0]), atol=1e-12)
+    # without the collection-frame pose (robots in another frame) the state is frame-independent
+    moved = A.pose7_to_matrix(random_poses(rng, 1))[0] @ tw
+    rel_only = A.wrist_state(tw, np.array([0.03, 0.04]), world=False)
+    assert rel_only.shape == (A.wrist_state_dim(2, world=False),) == (11,)
+    np.testing.assert_allclose(A.wrist_state(moved, np.array([0.03, 0.04]), world=False), rel_only, atol=1e-12)
 
 
 def test_normalisation_round_trip_both_modes(rng):
