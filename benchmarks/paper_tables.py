@@ -121,6 +121,14 @@ def markdown(doc: dict[str, Any]) -> str:
     lines.append("|---|---|" + "---|" * len(METHODS))
     lines.append(f"| {p['ego_task']} | {p['ego_size']} | "
                  + " | ".join(cell(doc["ego"].get(k)) for k, _ in METHODS) + " |")
+    tr = [doc["trainings"].get(f"ego-{p['ego_task']}-{k}", {}) for k, _ in METHODS]
+    lines.append("| val. chunk MSE | | " + " | ".join(
+        f"{t['val_action_mse']:.3f}" if isinstance(t.get("val_action_mse"), float) else "…" for t in tr) + " |")
+    gt = doc["trainings"].get(f"ego-{p['ego_task']}-gerp", {})
+    if isinstance(gt.get("val_alpha"), float):
+        lines += ["", f"GERP on held-out episodes: base-branch MSE {gt.get('val_base_mse', float('nan')):.3f}, "
+                  f"egocentric-branch MSE {gt.get('val_residual_mse', float('nan')):.3f}, fused "
+                  f"{gt.get('val_action_mse', float('nan')):.3f}, mean gate {gt['val_alpha']:.3f}."]
     g = doc["ego"].get("gerp")
     if g and g.get("alpha_mean") is not None:
         lines += ["", f"GERP's mean gate value over its rollouts: α = {g['alpha_mean']:.3f}"
@@ -259,11 +267,13 @@ def alpha_figure(trace: dict[str, list[Any]], path: Path, title: str) -> Path:
     ax2.set_ylabel("subgoals done")
     ax2.set_ylim(-0.1, max(2.1, stage.max() + 0.1) if len(stage) else 2.1)
     ax.set_title(title)
+    from matplotlib.patches import Patch
+
     h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, loc="upper right", fontsize=8, title="grey: target occluded in the wrist view",
-              title_fontsize=7)
-    fig.tight_layout()
+    fig.legend(h1 + h2 + [Patch(color="0.85")], l1 + l2 + ["target occluded in the wrist view"],
+               loc="lower center", ncol=3, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -351,8 +361,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=JSON", help="override a profile value")
     ap.add_argument("--only", choices=["scaling", "ego"], help="run one table only")
+    ap.add_argument("--render", action="store_true", help="only rebuild the .md and the PNG from the .json")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    if args.render:
+        path = Path(args.out) / "paper_tables.json"
+        doc = json.loads(path.read_text())
+        tr = doc.get("ego", {}).get("gerp", {}).get("alpha_trace")
+        if tr:
+            k = tr["trial"]
+            t = doc["ego"]["gerp"]["per_trial"][k]
+            alpha_figure(tr, Path(args.out) / "paper_tables_alpha.png",
+                         f"GERP gate on {doc['params']['ego_task']}, trial {k} ({t['termination']}, "
+                         f"TPS {100 * t['progress']:.0f}%)")
+        (Path(args.out) / "paper_tables.md").write_text(markdown(doc))
+        print(markdown(doc))
+        return 0
     p = dict(PROFILES[args.profile])
     for kv in args.set:
         k, _, v = kv.partition("=")
