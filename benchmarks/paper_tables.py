@@ -59,6 +59,7 @@ PROFILES: dict[str, dict[str, Any]] = {
     },
 }
 METHODS = (("base", "Wrist Only"), ("direct", "Wrist+Ego Direct"), ("gerp", "GERP"))
+REEVAL = False  # --reeval: evaluate the trained policies again (collections and trainings are kept)
 
 
 class Tables:
@@ -116,11 +117,26 @@ def markdown(doc: dict[str, Any]) -> str:
             tr = [doc["trainings"].get(f"scaling-{task}-{mode}-{n}", {}) for n in sizes]
             lines.append(f"| {task} | {mark} | " + " | ".join(
                 f"{t['val_action_mse']:.3f}" if isinstance(t.get("val_action_mse"), float) else "…" for t in tr) + " |")
+    if any(isinstance(v, dict) and v.get("mean_closest_m") is not None
+           for m in doc["scaling"].values() for by in m.values() for v in by.values()):
+        lines += ["", "Closest approach of the tool point to the cube, mean over trials (cm; not in the paper):", ""]
+        lines.append("| Task | EgoGuide | " + " | ".join(f"{n} Demos" for n in sizes) + " |")
+        lines.append("|---|---|" + "---|" * len(sizes))
+        for task in p["scaling_tasks"]:
+            for mode, mark in (("unguided", "✗"), ("guided", "✓")):
+                row = doc["scaling"].get(task, {}).get(mode, {})
+                vals = [row.get(str(n), {}).get("mean_closest_m") for n in sizes]
+                lines.append(f"| {task} | {mark} | " + " | ".join("…" if v is None else f"{100 * v:.1f}" for v in vals)
+                             + " |")
     lines += ["", f"## (b) Egocentric policies on `{p['ego_task']}` ({p['ego_size']} guided demos)", ""]
     lines.append("| Task | #Demos | " + " | ".join(name for _, name in METHODS) + " |")
     lines.append("|---|---|" + "---|" * len(METHODS))
     lines.append(f"| {p['ego_task']} | {p['ego_size']} | "
                  + " | ".join(cell(doc["ego"].get(k)) for k, _ in METHODS) + " |")
+    if any((doc["ego"].get(k) or {}).get("mean_closest_m") is not None for k, _ in METHODS):
+        lines.append("| closest approach, cm | | " + " | ".join(
+            "…" if (doc["ego"].get(k) or {}).get("mean_closest_m") is None
+            else f"{100 * doc['ego'][k]['mean_closest_m']:.1f}" for k, _ in METHODS) + " |")
     tr = [doc["trainings"].get(f"ego-{p['ego_task']}-{k}", {}) for k, _ in METHODS]
     lines.append("| val. chunk MSE | | " + " | ".join(
         f"{t['val_action_mse']:.3f}" if isinstance(t.get("val_action_mse"), float) else "…" for t in tr) + " |")
@@ -307,7 +323,7 @@ def guarded(tables: Tables, what: str, fn: Any, *a: Any, **k: Any) -> Any:
 
 def scaling_cell(tables: Tables, work: Path, task: str, mode: str, n: int, p: dict[str, Any]) -> None:
     done = tables.doc["scaling"].get(task, {}).get(mode, {}).get(str(n))
-    if done:
+    if done and not REEVAL:
         return
     data = collect_to(tables, work, task, mode, n, p)
     key = f"scaling-{task}-{mode}-{n}"
@@ -329,7 +345,7 @@ def ego_table(tables: Tables, work: Path, p: dict[str, Any]) -> None:
                              p["gerp_steps"], base=base)
     results = {}
     for kind, name in METHODS:
-        if tables.doc["ego"].get(kind):
+        if tables.doc["ego"].get(kind) and not REEVAL:
             continue
         pp = dict(p, rollout_store=str(work / "rollouts")) if kind == "gerp" else p
         r = evaluate_run(runs[kind], task, pp, name, trace=kind == "gerp")
@@ -362,7 +378,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=JSON", help="override a profile value")
     ap.add_argument("--only", choices=["scaling", "ego"], help="run one table only")
     ap.add_argument("--render", action="store_true", help="only rebuild the .md and the PNG from the .json")
+    ap.add_argument("--reeval", action="store_true",
+                    help="evaluate the policies of a finished run again (same --work; nothing is retrained)")
     args = ap.parse_args(argv)
+    global REEVAL
+    REEVAL = args.reeval
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     if args.render:
         path = Path(args.out) / "paper_tables.json"

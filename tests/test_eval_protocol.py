@@ -37,6 +37,7 @@ def test_oracle_eval_is_reproducible_per_seed_and_succeeds():
     assert _key(a) == _key(b)
     assert a.success_rate == 1.0 and a.progress_score == 1.0
     assert {t.termination for t in a.trials} == {"success"}
+    assert all(t.closest_m < 0.02 for t in a.trials)  # it grasped the cube
     # another seed: other layouts
     other = [World("pick_cube", seed=trial_seed(5, i), mode="robot").layout for i in range(2)]
     assert [{k: list(v) for k, v in lay.items()} for lay in other] != [t.layout for t in a.trials]

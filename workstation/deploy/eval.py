@@ -17,6 +17,8 @@ The paper's protocol (appendix, Task Details and Deployment), in the simulated c
   ours is per task, ``TIME_LIMITS``, several times what the scripted oracle needs);
 - success rate (SR) = share of trials that succeed; task progress score (TPS) = mean over trials of
   the share of subgoals achieved (pick_cube / occluded: 50 % picked, 100 % placed; sort: 25/50/75/100 %).
+  Not in the paper, reported next to them: how close the tool point came to the first object
+  ("closest cm"), which still tells policies apart when none of them grasps.
 
 In-process, on purpose: bridge, simulated world and runner share one process and a ``LockstepClock``
 (simulated time), talking over LCM ``memq://`` with HMAC-tagged envelopes. The bridge's control cycle
@@ -34,6 +36,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import math
 import re
 import sys
 import time
@@ -103,6 +106,9 @@ class TrialResult:
     refused_commands: int = 0
     stale_ticks: int = 0
     targets_dropped: int = 0
+    # not in the paper: how close the tool point came to the first subgoal's object (m), a finer
+    # reading of a policy that never grasps
+    closest_m: float = float("nan")
     episode_id: str = ""
 
 
@@ -130,7 +136,8 @@ class EvalResult:
                 "terminations": dict(Counter(t.termination for t in tr)),
                 "mean_duration_s": float(np.mean([t.duration_s for t in tr])) if tr else 0.0,
                 "wall_s": float(sum(t.wall_s for t in tr)),
-                "alpha_mean": _mean([t.alpha_mean for t in tr])}
+                "alpha_mean": _mean([t.alpha_mean for t in tr]),
+                "mean_closest_m": _mean([t.closest_m for t in tr if math.isfinite(t.closest_m)])}
 
     def to_dict(self) -> dict[str, Any]:
         return {**self.summary(), "config": self.config, "policy": self.policy,
@@ -238,9 +245,12 @@ def run_trial(policy: Any, cell: SimCell, i: int, recorder: Any = None, method: 
     limit = cfg.time_limit()
     tr: dict[str, list[Any]] = {"t": [], "alpha": [], "occluding": [], "stage": []}
     ended: list[str] = []
+    first = world.task.subgoals[0].obj
+    closest = [math.inf]
 
     def until(info: TickInfo) -> bool:
         w = cell.world()
+        closest[0] = min(closest[0], float(np.linalg.norm(w.tool[:3, 3] - w.body(first).pose[:3, 3])))
         if trace:
             tr["t"].append((info.t_sched_ns - t0) / 1e9)
             tr["alpha"].append(info.alpha)
@@ -264,7 +274,8 @@ def run_trial(policy: Any, cell: SimCell, i: int, recorder: Any = None, method: 
                       termination=term, duration_s=(cell.clock.now_ns() - t0) / 1e9, ticks=st["ticks"],
                       wall_s=time.perf_counter() - t_wall, alpha_mean=st["alpha_mean"],
                       clipped_commands=bridge.counters.clipped_commands, refused_commands=bridge.refused_total(),
-                      stale_ticks=sum(st["refused"].values()), targets_dropped=st["targets_dropped"])
+                      stale_ticks=sum(st["refused"].values()), targets_dropped=st["targets_dropped"],
+                      closest_m=closest[0])
     if recorder is not None:
         row = recorder.finish({k: v for k, v in asdict(res).items() if k != "layout"} | {"layout": layout},
                               policy_meta or {}, asdict(rc))
@@ -325,10 +336,12 @@ def evaluate_spec(spec: str, cfg: EvalConfig, method: str = "", device: str = "c
 
 # --- output ---------------------------------------------------------------------------------------
 def table(results: list[EvalResult]) -> str:
-    rows = [("method", "task", "trials", "SR / TPS", "mean s", "terminations")]
+    rows = [("method", "task", "trials", "SR / TPS", "mean s", "closest cm", "terminations")]
     for r in results:
         s = r.summary()
+        c = s["mean_closest_m"]
         rows.append((r.method, r.task, str(s["trials"]), r.cell(), f"{s['mean_duration_s']:.1f}",
+                     "-" if c is None else f"{100 * c:.1f}",
                      ", ".join(f"{k} {v}" for k, v in sorted(s["terminations"].items()))))
     w = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(c.ljust(w[i]) for i, c in enumerate(row)) for row in rows)
