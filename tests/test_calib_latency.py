@@ -242,7 +242,7 @@ def test_the_edge_subtracts_the_camera_delay_from_frame_times(tmp_path):
         "encoder": {"device": ""},
         "headset": {"bind": f"127.0.0.1:{hs}", "exumi_bind": ""},
         "workstation": {"url": f"udp://127.0.0.1:{ws}?bind=127.0.0.1:{ctrl}"},
-        "merge": {"max_wait_ms": 0.0},
+        "merge": {"merge_delay_ms": 0.0},
     })
     svc = EdgeService(cfg).start()
     try:
