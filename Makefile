@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.egoguide-installed
 
-.PHONY: demo test lint typecheck pytest bench fuzz clean
+.PHONY: demo test lint typecheck pytest bench paper-tables fuzz clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -34,8 +34,13 @@ pytest: $(STAMP)
 
 test: lint typecheck pytest
 
+# Every figure but the paper tables (about an hour on 2 cores: `make paper-tables`).
 bench: $(STAMP)
-	for b in benchmarks/*.py; do scripts/netns $(PY) $$b || exit 1; done
+	for b in benchmarks/*.py; do case $$b in *paper_tables*) continue;; esac; \
+	  scripts/netns $(PY) $$b || exit 1; done
+
+paper-tables: $(STAMP)
+	scripts/netns $(PY) benchmarks/paper_tables.py --profile quick
 
 fuzz: $(STAMP)
 	$(VENV)/bin/egoguide fuzz --seconds 60
