@@ -13,8 +13,9 @@ Figures (benchmarks/results/policy.json):
 - ``latency``: ``Policy.predict`` at batch 1 — observation in (images at the model's input size, pose
   history), absolute targets out — for Wrist-Only, Wrist+Ego-Direct and GERP, at the simulated image
   size and at 224 x 224, p50 / p99 over interleaved calls (the three policies take turns, so machine
-  noise hits them alike). GERP is also timed with its two flows run apart (no stacked expert), to show
-  what the stacking buys. Goal at the simulated size: GERP p99 <= 50 ms and <= 1.6 x Wrist-Only.
+  noise hits them alike). GERP runs with its default, lighter egocentric branch (expert 128 wide), and
+  for comparison with a branch as big as the base, whose two experts are stacked into one module, and
+  the same with the two flows run apart. Goal at the simulated size: GERP p99 <= 50 ms and <= 1.6 x Wrist-Only.
 - ``gate``: not speed — the gate test's training run with both composed-loss estimates (``sample``, the
   default, and ``one_step``), α and errors where only one view informs (the README's table).
 
@@ -58,11 +59,14 @@ def _data(size: int):
 def _models(size: int):
     src, dc, frames, stats = _data(size)
     mc = ModelConfig()
+    full = ModelConfig(residual_hidden=0, residual_blocks=0)  # a branch as big as the base
     torch.manual_seed(0)
     base = FlowPolicy("base", mc, dc, [TASK], stats)
     direct = FlowPolicy("direct", mc, dc, [TASK], stats)
     gerp = GERP(FlowPolicy("base", mc, dc, [TASK], stats), mc, dc, [TASK], stats)
-    return src, dc, frames, stats, {"base": base, "direct": direct, "gerp": gerp}
+    gerp_full = GERP(FlowPolicy("base", mc, dc, [TASK], stats), full, dc, [TASK], stats)
+    return src, dc, frames, stats, {"base": (base, mc), "direct": (direct, mc), "gerp": (gerp, mc),
+                                    "gerp_full": (gerp_full, full)}
 
 
 def bench_train(size: int, steps: int, batch: int = 32) -> dict[str, Any]:
@@ -73,8 +77,8 @@ def bench_train(size: int, steps: int, batch: int = 32) -> dict[str, Any]:
 
     b = default_collate(ds.__getitems__(items))
     out: dict[str, Any] = {"image_size": size, "batch": batch, "steps": steps}
-    for name, model, kw in (("base", models["base"], {}), ("gerp_warmup", models["gerp"], {"lambda_act": 0.0}),
-                            ("gerp_composed", models["gerp"], {"lambda_act": 1.0})):
+    for name, model, kw in (("base", models["base"][0], {}), ("gerp_warmup", models["gerp"][0], {"lambda_act": 0.0}),
+                            ("gerp_composed", models["gerp"][0], {"lambda_act": 1.0})):
         model.train()
         params = [p for n, p in model.named_parameters() if p.requires_grad and not n.startswith("base.")]
         opt = torch.optim.AdamW(params, lr=1e-4)
@@ -114,14 +118,15 @@ def bench_train_e2e(size: int, steps: int, workers: int = 2) -> dict[str, Any]:
     return {"image_size": size, "workers": workers, "samples_per_s": float(np.median(rates))}
 
 
-def _policy(model, dc: DataConfig, stats, kind: str, tmp: Path) -> Policy:
-    cfg = PolicyConfig(kind=kind, data=dc, model=ModelConfig())
+def _policy(model, mc: ModelConfig, dc: DataConfig, stats, name: str, tmp: Path) -> Policy:
+    kind = "gerp" if name.startswith("gerp") else name
+    cfg = PolicyConfig(kind=kind, data=dc, model=mc)
     meta = {"kind": kind, "config": cfg.to_dict(), "tasks": [TASK], "fps": 20.0, "step": 0, "task_feature_dim": None,
             "base": {"kind": "internal", "meta": {"kind": "base", "config": PolicyConfig(kind="base", data=dc).to_dict(),
                                                   "tasks": [TASK], "format": "egoguide-policy"},
                      "stats": stats.to_dict()} if kind == "gerp" else None}
-    save_checkpoint(tmp / kind, model=model, meta=meta, stats=stats)
-    return Policy.load(tmp / kind)  # through the same loading path as deployment
+    save_checkpoint(tmp / name, model=model, meta=meta, stats=stats)
+    return Policy.load(tmp / name)  # through the same loading path as deployment
 
 
 def bench_latency(size: int, iters: int) -> dict[str, Any]:
@@ -133,11 +138,11 @@ def bench_latency(size: int, iters: int) -> dict[str, Any]:
                       gripper_width=a.gripper_width[9:11], head_image=src.image(ep, "head", 10),
                       head_pose=a.head_pose[10], task=TASK)
     with tempfile.TemporaryDirectory() as tmp:
-        pols = {k: _policy(m, dc, stats, k, Path(tmp)) for k, m in models.items()}
-    unfused = Policy(pols["gerp"].model, pols["gerp"].meta)
+        pols = {k: _policy(m, mc, dc, stats, k, Path(tmp)) for k, (m, mc) in models.items()}
+    unfused = Policy(pols["gerp_full"].model, pols["gerp_full"].meta)
     unfused._stacked = None
-    pols["gerp_unstacked"] = unfused
-    names = ["base", "direct", "gerp", "gerp_unstacked"]
+    pols["gerp_full_unstacked"] = unfused
+    names = ["base", "direct", "gerp", "gerp_full", "gerp_full_unstacked"]
     times: dict[str, list[float]] = {k: [] for k in names}
     cpu: dict[str, list[float]] = {k: [] for k in names}
     for i in range(iters + 20):
@@ -178,7 +183,7 @@ def bench_gate() -> dict[str, Any]:
             data=DataConfig(image_size=16, augment=False, num_workers=0, val_fraction=0.0),
             model=ModelConfig(conv_channels=(8, 16), head_channels=(8, 16), conv_refine=True, keypoints=16,
                               feature_dim=32, hidden=64, blocks=2, state_hidden=32, task_dim=8, time_dim=32,
-                              gate_hidden=32, noise_samples=4),
+                              gate_hidden=32, noise_samples=4, residual_hidden=0, residual_blocks=0),
             train=TrainConfig(steps=steps, batch_size=32, lr=2e-3, log_every=50, ema_decay=0.99, warmup_frac=0.03,
                               weight_decay=0.0, save_every=steps, val_every=steps, **kw))
 
@@ -257,9 +262,9 @@ def main() -> int:
     heads = []
     for r in res["latency"]:
         heads += [f"{r['image_size']}px cpu50"]
-    print(f"  {'':18s} " + " ".join(f"{h:>10s}" for h in [*heads_wall, *heads]))
+    print(f"  {'':18s} " + " ".join(f"{h:>10s}" for h in [*heads_wall, *heads]))  # noqa: E501
     for k, label in (("base", "Wrist-Only"), ("direct", "Wrist+Ego-Direct"), ("gerp", "GERP"),
-                     ("gerp_unstacked", "GERP (unstacked)")):
+                     ("gerp_full", "GERP, full branch"), ("gerp_full_unstacked", "  same, unstacked")):
         print(f"  {label:18s} " + " ".join(f"{r[k]['p50_ms']:10.2f} {r[k]['p99_ms']:10.2f}" for r in res["latency"])
               + " " + " ".join(f"{r[k]['cpu_p50_ms']:10.2f}" for r in res["latency"]))
     print("  GERP / Wrist-Only: " + ", ".join(f"{r['image_size']}px p50 {r['gerp_over_base_p50']:.2f}x "

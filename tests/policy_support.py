@@ -21,7 +21,8 @@ def tiny_cfg(steps: int = 20, image: int = 16, **train) -> PolicyConfig:
     return PolicyConfig(
         data=DataConfig(image_size=image, augment=False, num_workers=0),
         model=ModelConfig(conv_channels=(8, 16), head_channels=(8, 16), conv_refine=True, keypoints=16, feature_dim=32, hidden=64, blocks=2,
-                          state_hidden=32, task_dim=8, time_dim=32, gate_hidden=32),
+                          state_hidden=32, task_dim=8, time_dim=32, gate_hidden=32, residual_hidden=0,
+                          residual_blocks=0),
         train=TrainConfig(**t))
 
 

@@ -49,7 +49,7 @@ SCRIPT = textwrap.dedent('''
         """Gradients of one fixed batch of n samples; under DDP each process takes its shard."""
         src = open_source("synthetic:gate?episodes=4&length=16&size=16")
         dc = DataConfig(image_size=16, augment=False)
-        mc = ModelConfig(conv_channels=(8, 16), head_channels=(8, 16), keypoints=8, feature_dim=16, hidden=32, blocks=1, state_hidden=16,
+        mc = ModelConfig(conv_channels=(8, 16), head_channels=(8, 16), residual_hidden=0, keypoints=8, feature_dim=16, hidden=32, blocks=1, state_hidden=16,
                          task_dim=8, time_dim=16, gate_hidden=16, composed_estimate="one_step")
         frames = load_frames(src, src.episodes())
         stats = compute_stats(frames, dc)

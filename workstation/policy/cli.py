@@ -60,6 +60,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--head-channels", help="egocentric-view conv encoder channels (default 16,32,64,128)")
     g.add_argument("--hidden", type=int)
     g.add_argument("--blocks", type=int)
+    g.add_argument("--residual-hidden", type=int, help="gerp: the egocentric branch's width (default 128; 0: --hidden)")
+    g.add_argument("--residual-blocks", type=int, help="gerp: the branch's depth (default 3; 0: --blocks)")
     g.add_argument("--noise-samples", type=int, help="flow-matching draws per observation (default 1)")
     g.add_argument("--gate", choices=["scalar", "per_step"])
     g.add_argument("--composed", choices=["sample", "one_step"], help="A^r in GERP's composed loss (README)")
@@ -100,6 +102,7 @@ def build_config(args: argparse.Namespace):
                            ("workers", d, "num_workers"), ("encoder", m, "encoder"),
                            ("encoder_path", m, "encoder_path"), ("task_encoder", m, "task_encoder"),
                            ("task_model", m, "task_model"), ("hidden", m, "hidden"), ("blocks", m, "blocks"),
+                           ("residual_hidden", m, "residual_hidden"), ("residual_blocks", m, "residual_blocks"),
                            ("noise_samples", m, "noise_samples"), ("gate", m, "gate"),
                            ("composed", m, "composed_estimate"), ("batch_size", t, "batch_size"),
                            ("lr", t, "lr"), ("weight_decay", t, "weight_decay"), ("ema_decay", t, "ema_decay"),

@@ -54,8 +54,13 @@ class ModelConfig:
     task_encoder: Literal["embedding", "clip"] = "embedding"
     task_model: str | None = None  # CLIP text model folder for task_encoder="clip"
     task_dim: int = 32
-    hidden: int = 256  # action-expert width
+    hidden: int = 256  # action-expert width (and the observation feature it is conditioned on)
     blocks: int = 3  # residual MLP blocks in the action expert
+    # GERP's egocentric branch: its own (lighter) width and depth; 0 = the same as hidden / blocks. The
+    # paper's branch trains in 3 h where the wrist-only policy takes 5 h; at batch 1 on a CPU the expert's
+    # weight traffic is most of a policy's cost, so a lighter branch is most of what keeps GERP cheap.
+    residual_hidden: int = 128
+    residual_blocks: int = 3
     mlp_ratio: int = 2
     time_dim: int = 64  # sinusoidal time embedding width
     min_period: float = 4e-3  # openpi posemb_sincos

@@ -86,9 +86,12 @@ class FlowPolicy(nn.Module):
         self.tasks = list(tasks)
         self.chunk, self.action_dim = data.chunk, ACTION_DIM
         self.views, self.state_keys = VIEW_SETS[role], STATE_SETS[role]
-        self.obs = ObsEncoder(model, self.views, self.state_keys, tasks, stats, data, model.hidden, task_features)
-        self.expert = FlowExpert(data.chunk, ACTION_DIM, model.hidden, model.hidden, model.blocks,
-                                 model.mlp_ratio, model.time_dim)
+        hidden, blocks = model.hidden, model.blocks
+        if role == "residual":
+            hidden, blocks = model.residual_hidden or hidden, model.residual_blocks or blocks
+        self.hidden = hidden
+        self.obs = ObsEncoder(model, self.views, self.state_keys, tasks, stats, data, hidden, task_features)
+        self.expert = FlowExpert(data.chunk, ACTION_DIM, hidden, hidden, blocks, model.mlp_ratio, model.time_dim)
         self.action_norm = Normalizer(stats["actions"], data.norm_mode, data.min_std)
 
     # --- training ----------------------------------------------------------------------------------
@@ -200,7 +203,7 @@ class GERP(nn.Module):
         self.mcfg, self.dcfg, self.tasks = model, data, list(tasks)
         self.chunk, self.action_dim = data.chunk, ACTION_DIM
         self.residual = FlowPolicy("residual", model, data, tasks, stats, task_features)
-        self.gate = Gate(model.hidden, data.chunk, ACTION_DIM, model.gate_hidden, model.gate == "per_step",
+        self.gate = Gate(self.residual.hidden, data.chunk, ACTION_DIM, model.gate_hidden, model.gate == "per_step",
                          model.gate_init)
         if self.internal_base and not (
                 torch.equal(base.action_norm.scale.cpu(), self.action_norm.scale.cpu())
