@@ -333,8 +333,9 @@ class PolicyRunner:
         now = self.clock.now_ns()
         sch = schedule_chunk(self.chunk_obs_t, ch.dt_s, now, exec_margin_s=c.exec_margin_s,
                              action_latency_s=c.action_latency_s, period_ns=self.period_ns)
-        info.dropped = sch.dropped
-        self.counters.targets_dropped += sch.dropped
+        if info.inferred:  # on a re-send, the steps before now were executed, not dropped
+            info.dropped = sch.dropped
+            self.counters.targets_dropped += sch.dropped
         self.counters.fallbacks += int(sch.fallback)
         info.alpha = alpha_at(ch.alpha, int(sch.indices[0]))
         targets = []
