@@ -300,8 +300,9 @@ class HeadsetLink:
                 self.errors.add("exumi", f"not an exUMI datagram from {addr[0]}")
                 continue
             try:
-                p = parse_exumi(data, now, self.cfg.limits,
-                                recording=self.last_packet.recording if self.last_packet else False)
+                # exUMI's Y/N flag is its recording toggle (read from the app's source), so the
+                # recording state comes from the datagram itself.
+                p = parse_exumi(data, now, self.cfg.limits)
             except ProtocolError as e:
                 self.stats.exumi_bad += 1
                 self.errors.add("exumi", str(e))
