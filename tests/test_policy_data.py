@@ -218,3 +218,19 @@ def test_simulated_world_episodes_train(tmp_path):
     with one_thread():
         r = train("direct", src, tmp_path / "run", tiny_cfg(steps=2, batch_size=8, image=32), progress=False)
     assert r["step"] == 2 and np.isfinite(r["loss"])
+
+
+def test_data_without_a_headset_trains_the_base_only(tmp_path):
+    class NoHeadset(SyntheticSource):
+        def arrays(self, episode_id):
+            a = super().arrays(episode_id)
+            a.missing |= 2 | 8  # Missing.HEAD_IMAGE | Missing.HEAD_POSE on every frame
+            a.head_pose[:] = np.nan
+            return a
+
+    src = NoHeadset("wrist", episodes=3, length=16, size=16)
+    with one_thread():
+        r = train("base", src, tmp_path / "base", tiny_cfg(steps=2, batch_size=8), progress=False)
+        assert r["step"] == 2 and np.isfinite(r["loss"])
+        with pytest.raises(ValueError, match="no usable frames"):
+            train("direct", src, tmp_path / "direct", tiny_cfg(steps=2, batch_size=8), progress=False)

@@ -7,8 +7,9 @@ A sample at frame t holds
 - the action chunk of K steps from t + offset, wrist-relative (``actions``, (K,10)), with
   ``action_mask`` false where the chunk runs past the episode end (padded with the last pose, as
   LeRobot's ``*_is_pad``) or where the wrist pose was missing.
-Frames at 20 Hz are used as recorded (no downsampling). Frames whose own wrist pose, head pose, gripper
-width or either image is missing are not used as sample frames.
+Frames at 20 Hz are used as recorded (no downsampling). Frames whose own wrist pose, gripper width or
+wrist image is missing are not used as sample frames, nor, for the policies that use the egocentric
+view (direct, GERP), those missing the head pose or image.
 """
 
 from __future__ import annotations
@@ -33,6 +34,12 @@ log = logging.getLogger(__name__)
 # Missing bits (egoguide.protocol.messages.Missing); repeated here as plain ints to keep workers light.
 _WRIST_IMAGE, _HEAD_IMAGE, _WRIST_POSE, _HEAD_POSE, _GRIPPER = 1, 2, 4, 8, 16
 _NEEDED = _WRIST_IMAGE | _HEAD_IMAGE | _WRIST_POSE | _HEAD_POSE | _GRIPPER
+WRIST_ONLY = _WRIST_IMAGE | _WRIST_POSE | _GRIPPER  # what the base policy needs: data without a headset train it
+
+
+def needed_for(kind: str) -> int:
+    """Missing bits that disqualify a sample frame for a policy kind."""
+    return WRIST_ONLY if kind == "base" else _NEEDED
 
 
 def split_episodes(ids: Sequence[str], val_fraction: float = 0.03, seed: int = 0) -> tuple[list[str], list[str]]:
@@ -61,19 +68,21 @@ class EpisodeFrames:
     pose_ok: np.ndarray  # (N,) bool
 
     @classmethod
-    def load(cls, source: EpisodeSource, info: EpisodeInfo) -> EpisodeFrames:
+    def load(cls, source: EpisodeSource, info: EpisodeInfo, needed: int = _NEEDED) -> EpisodeFrames:
         a = source.arrays(info.id)
         n = len(a.t_ns)
         missing = np.asarray(a.missing, dtype=np.int64)
-        finite = (np.isfinite(a.wrist_pose).all(-1) & np.isfinite(a.head_pose).all(-1)
-                  & np.isfinite(a.gripper_width))
-        wq = np.linalg.norm(np.asarray(a.wrist_pose, float)[:, 3:], axis=-1)
-        hq = np.linalg.norm(np.asarray(a.head_pose, float)[:, 3:], axis=-1)
-        finite &= (wq > 0.5) & (hq > 0.5)  # zero quaternions mark absent poses in some writers
+        wq = np.linalg.norm(np.nan_to_num(np.asarray(a.wrist_pose, float)[:, 3:]), axis=-1)
+        hq = np.linalg.norm(np.nan_to_num(np.asarray(a.head_pose, float)[:, 3:]), axis=-1)
+        # zero quaternions mark absent poses in some writers, NaN rows in the store
         pose_ok = ((missing & _WRIST_POSE) == 0) & np.isfinite(a.wrist_pose).all(-1) & (wq > 0.5)
-        usable = ((missing & _NEEDED) == 0) & finite
+        head_ok = ((missing & _HEAD_POSE) == 0) & np.isfinite(a.head_pose).all(-1) & (hq > 0.5)
+        finite = pose_ok & np.isfinite(a.gripper_width)
+        if needed & _HEAD_POSE:
+            finite &= head_ok
+        usable = ((missing & needed) == 0) & finite
         wp = np.where(pose_ok[:, None], a.wrist_pose, [0, 0, 0, 0, 0, 0, 1.0])
-        hp = np.where(finite[:, None], a.head_pose, [0, 0, 0, 0, 0, 0, 1.0])
+        hp = np.where(head_ok[:, None], a.head_pose, [0, 0, 0, 0, 0, 0, 1.0])
         fill = np.where(pose_ok, np.arange(n), -1)
         fill = np.maximum.accumulate(fill) if n else fill
         first = int(np.argmax(pose_ok)) if pose_ok.any() else 0
@@ -113,8 +122,8 @@ class EpisodeFrames:
         }
 
 
-def load_frames(source: EpisodeSource, infos: Sequence[EpisodeInfo]) -> list[EpisodeFrames]:
-    return [EpisodeFrames.load(source, i) for i in infos]
+def load_frames(source: EpisodeSource, infos: Sequence[EpisodeInfo], needed: int = _NEEDED) -> list[EpisodeFrames]:
+    return [EpisodeFrames.load(source, i, needed) for i in infos]
 
 
 def compute_stats(episodes: Sequence[EpisodeFrames], cfg: DataConfig) -> NormStats:

@@ -33,7 +33,15 @@ from torch.utils.data import DistributedSampler
 
 from . import checkpoint as ck
 from .config import PolicyConfig
-from .dataset import PolicyDataset, SeededSampler, compute_stats, load_frames, make_loader, split_episodes
+from .dataset import (
+    PolicyDataset,
+    SeededSampler,
+    compute_stats,
+    load_frames,
+    make_loader,
+    needed_for,
+    split_episodes,
+)
 from .models.policy import GERP, VIEW_SETS, BasePolicy, FlowPolicy, euler_sample, masked_mse
 from .normalize import NormStats
 from .sources import EpisodeSource, open_source
@@ -168,8 +176,9 @@ class Trainer:
         self.fps = fps.pop()
         train_ids, val_ids = split_episodes([i.id for i in infos], dc.val_fraction, dc.split_seed)
         by_id = {i.id: i for i in infos}
-        self.train_frames = load_frames(self.source, [by_id[i] for i in train_ids])
-        self.val_frames = load_frames(self.source, [by_id[i] for i in val_ids])
+        need = needed_for(self.kind)
+        self.train_frames = load_frames(self.source, [by_id[i] for i in train_ids], need)
+        self.val_frames = load_frames(self.source, [by_id[i] for i in val_ids], need)
         self.split = {"train": train_ids, "val": val_ids}
         self.data_tasks = sorted({i.task for i in infos})
 
