@@ -248,9 +248,9 @@ class Trainer:
             from safetensors.torch import load_file
 
             st = json.loads((self.start_ckpt / "trainer_state.json").read_text())
-            ck.load_optimizer(self.opt, {k: v.to(dev) for k, v in
-                                         load_file(str(self.start_ckpt / "optimizer.safetensors")).items()},
-                              st["optimizer"])
+            # CPU tensors: Optimizer.load_state_dict moves moments to their parameters' device and keeps
+            # the step counters where AdamW wants them (on the CPU unless capturable/fused)
+            ck.load_optimizer(self.opt, load_file(str(self.start_ckpt / "optimizer.safetensors")), st["optimizer"])
             self.ema.load({k: v.to(dev) for k, v in load_file(str(self.start_ckpt / "ema.safetensors")).items()})
             self.step = int(st["step"])
         self.ddp: nn.Module = self.model
