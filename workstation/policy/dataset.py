@@ -237,4 +237,8 @@ def make_loader(dataset: PolicyDataset, batch_size: int, sampler: Sampler | None
     return DataLoader(dataset, batch_size=batch_size, sampler=sampler, shuffle=False,
                       num_workers=num_workers, pin_memory=pin_memory, drop_last=drop_last,
                       worker_init_fn=_worker_init if num_workers else None,
+                      # Workers start from a clean forkserver, not a fork of this process: a fork of a
+                      # process that has used OpenCV's or OpenMP's thread pools (any trainer that
+                      # decoded an image, a daemon with live threads) can deadlock in the child.
+                      multiprocessing_context="forkserver" if num_workers else None,
                       persistent_workers=num_workers > 0, prefetch_factor=4 if num_workers else None)
