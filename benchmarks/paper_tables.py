@@ -39,14 +39,14 @@ log = logging.getLogger("paper_tables")
 
 PROFILES: dict[str, dict[str, Any]] = {
     # About an hour on a 2-core CPU shared with other work: one scaling task with two sizes, small
-    # images, a small network, 1000 training steps, 10 trials per policy with a 20 s limit (the
+    # images, a small network, 1500 training steps, 10 trials per policy with a 20 s limit (the
     # scripted oracle needs ~7 s). One torch thread and no loader workers: on a loaded 2-core machine
     # more threads made training 20x and inference 15x slower (OpenMP threads waiting on each other).
     # Enough to run every stage end to end; far too little training for the policies to succeed
     # often: read the numbers as a check of the pipeline, not of the method.
     "quick": {
         "scaling_tasks": ["pick_cube"], "sizes": [10, 30], "ego_task": "occluded", "ego_size": 30,
-        "trials": 10, "time_limit_s": 20.0, "image_size": 64, "steps": 1000, "gerp_steps": 1000,
+        "trials": 10, "time_limit_s": 20.0, "image_size": 64, "steps": 1500, "gerp_steps": 1500,
         "batch_size": 32, "channels": (16, 32, 64), "hidden": 128, "blocks": 2, "workers": 0,
         "composed": "one_step", "control_hz": 25.0, "threads": 1, "val_batches": 2,
     },
