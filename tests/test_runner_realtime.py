@@ -40,7 +40,8 @@ def test_runner_in_real_time_with_sim_cameras_over_the_sim_link():
     rt = LcmTransport("memq://", lc=shared, key=KEY, sender="policy-runner", clock="bridge",
                       subscribe=re.escape(channels.ROBOT_STATE))
     robot = SimRobot({"control_hz": 100.0, "cameras": [], "seed": 2})
-    bridge = RobotBridge(robot, bt, BridgeConfig(sim_link=f"127.0.0.1:{port}"), keyed=True)
+    bridge = RobotBridge(robot, bt, BridgeConfig(sim_link=f"127.0.0.1:{port}", hold_after_s=0.5, stop_after_s=0.6),
+                         keyed=True)
     bridge.start()
     stop = threading.Event()
     th = threading.Thread(target=bridge.run, kwargs={"should_stop": stop.is_set}, daemon=True)
@@ -54,7 +55,8 @@ def test_runner_in_real_time_with_sim_cameras_over_the_sim_link():
         runner = PolicyRunner(policy, rt, RealClock(), wrist, ego, np.asarray(sim_ego_calibration().T_ref_cam),
                               # a shared 2-core machine can starve any thread for 100 ms: lenient age
                               # limits here (the stale checks themselves are tested in lockstep)
-                              RunnerConfig(task="pick_cube", max_state_age_s=0.5, max_image_age_s=0.5))
+                              RunnerConfig(task="pick_cube", max_state_age_s=0.5, max_image_age_s=0.5,
+                                           deadline_s=0.5))
         deadline = time.monotonic() + 5.0
         while wrist.latest() is None and time.monotonic() < deadline:  # the cameras' first frames
             time.sleep(0.02)
