@@ -60,6 +60,7 @@ from .sources import CameraFeed, Frame, StateTracker
 log = logging.getLogger(__name__)
 
 STOP_MODES = ("estop", "fault")
+POLL_SLICE_S = 0.002  # longest single wait on the bus while idling towards a deadline
 
 
 class RunnerConfigError(ValueError):
@@ -201,13 +202,19 @@ class PolicyRunner:
         n = 0
         end = time.monotonic() + max(0.0, timeout_s)
         while True:
+            rem = end - time.monotonic()
             try:
-                r = self.transport.recv(timeout=max(0.0, end - time.monotonic()))
+                # Short slices: a transport that shares its LCM handle with another thread (memq, or a
+                # bridge in this process) may first wait for that thread's handle call, and a long
+                # wait would overshoot the tick's deadline.
+                r = self.transport.recv(timeout=max(0.0, min(rem, POLL_SLICE_S)))
             except TransportError as e:
                 log.warning("runner: bus error: %s", e)
                 return n
             if r is None:
-                return n
+                if rem <= POLL_SLICE_S:
+                    return n
+                continue
             if isinstance(r.msg, RobotState):
                 self.tracker.add(r.msg)
                 n += 1
