@@ -31,7 +31,7 @@ COMMANDS: dict[str, tuple[str, str] | tuple[str, str, tuple[str, ...]]] = {
     "eval": ("egoguide.workstation.deploy.eval", "evaluate policies in simulation: success rate / task progress"),
     "edge": ("egoguide.edge.cli", "the Raspberry Pi edge service: capture, merge and stream"),
     "emulate": ("egoguide.hw.emulate_cli", "emulated headset, encoder, or a whole rig on loopback"),
-    "calibrate": ("egoguide.hw.calibrate_cli", "calibration tools (gripper encoder, ...)"),
+    "calibrate": ("egoguide.hw.calibrate_cli", "calibration: gripper encoder, fisheye intrinsics, hand-eye, egocentric camera, latency"),
     "workstation": ("egoguide.workstation.cli", "the workstation daemon: ingest, record, filter, store"),
     "dataset": ("egoguide.workstation.cli", "dataset tools: list, stats, filter, export (LeRobot), verify"),
     "replay": ("egoguide.workstation.cli", "feed a session log through the real recording pipeline"),
