@@ -382,6 +382,22 @@ def _board_views(frames: list[Any], cal: Any, board: Any, args: argparse.Namespa
     return got
 
 
+def _pose_pairs(got: list, out: Out, hint: str = "") -> tuple[Any, Any]:
+    """The (mover pose, camera-to-board) pairs of the usable views, with a warning when the poses
+    rotate too little for hand-eye / robot-world solvers to be well determined."""
+    import numpy as np
+
+    from .extrinsics import rotation_spread_deg
+
+    A = np.array([f.pose for f, _, _ in got])
+    C = np.array([bp.T_cam_board for _, _, bp in got])
+    biggest, second = rotation_spread_deg(A)
+    out(f"rotation between poses: up to {biggest:.0f}°, second axis spread {second:.1f}°")
+    if biggest < 30 or second < 5:
+        out("warning: too little rotation (or all about one axis): the result is poorly determined" + hint)
+    return A, C
+
+
 def cmd_handeye(args: argparse.Namespace, out: Out = print) -> int:
     import numpy as np
 
@@ -391,7 +407,6 @@ def cmd_handeye(args: argparse.Namespace, out: Out = print) -> int:
         TransformFile,
         describe,
         hand_eye,
-        rotation_spread_deg,
         save_transform,
     )
     from .pose import inv, make_T, so3_exp
@@ -408,13 +423,7 @@ def cmd_handeye(args: argparse.Namespace, out: Out = print) -> int:
         if len(got) < 3:
             out("error: fewer than 3 views with the board and a controller pose")
             return 1
-        A = np.array([f.pose for f, _, _ in got])
-        C = np.array([bp.T_cam_board for _, _, bp in got])
-        biggest, second = rotation_spread_deg(A)
-        out(f"rotation between poses: up to {biggest:.0f}°, second axis spread {second:.1f}°")
-        if biggest < 30 or second < 5:
-            out("warning: too little rotation (or all about one axis): the result is poorly determined; turn "
-                "the gripper about different axes by 30° or more")
+        A, C = _pose_pairs(got, out, "; turn the gripper about different axes by 30° or more")
         res = hand_eye(A, C, sigma_t_m=args.sigma_mm / 1000, sigma_r_deg=args.sigma_deg, camera=cal.camera,
                        views=[v for _, v, _ in got], sigma_px=args.sigma_px)
     except (CalibrationError, ExtrinsicsError) as e:
@@ -533,10 +542,8 @@ def _ego_live(args: argparse.Namespace, out: Out, ask: Callable[[str], str] = in
 
 def cmd_ego_camera(args: argparse.Namespace, out: Out = print, ask: Callable[[str], str] = input,
                    robot: Any = None, camera: Any = None) -> int:
-    import numpy as np
-
     from ..camera_model import CalibrationError, save_calibration
-    from .extrinsics import ExtrinsicsError, describe, robot_world, rotation_spread_deg
+    from .extrinsics import ExtrinsicsError, describe, robot_world
     from .sources import save_frames
 
     board = _board(args.board)
@@ -551,12 +558,7 @@ def cmd_ego_camera(args: argparse.Namespace, out: Out = print, ask: Callable[[st
         if len(got) < 3:
             out("error: fewer than 3 views with the board and a robot pose")
             return 1
-        A = np.array([f.pose for f, _, _ in got])
-        C = np.array([bp.T_cam_board for _, _, bp in got])
-        biggest, second = rotation_spread_deg(A)
-        out(f"rotation between poses: up to {biggest:.0f}°, second axis spread {second:.1f}°")
-        if biggest < 30 or second < 5:
-            out("warning: too little rotation (or all about one axis): the result is poorly determined")
+        A, C = _pose_pairs(got, out)
         res = robot_world(A, C, camera=cal.camera, views=[v for _, v, _ in got])
     except (CalibrationError, ExtrinsicsError) as e:
         out(f"error: {e}")
