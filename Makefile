@@ -22,7 +22,7 @@ demo: $(STAMP)
 	$(VENV)/bin/egoguide demo
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check protocol hw edge workstation cli tests benchmarks
+	$(VENV)/bin/ruff check protocol common hw calibration sim edge workstation cli tests benchmarks
 
 typecheck: $(STAMP)
 	$(VENV)/bin/mypy protocol

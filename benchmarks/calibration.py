@@ -4,7 +4,7 @@ ingest path.
     .venv/bin/python benchmarks/calibration.py            # 5 seeds per scene
     .venv/bin/python benchmarks/calibration.py --seeds 2  # quicker
 
-Each scene is generated with a known answer (hw/calibration/synthetic.py), solved by the same code the
+Each scene is generated with a known answer (calibration/synthetic.py), solved by the same code the
 CLI runs, and the error reported as median and worst over the seeds:
 
 - ``fisheye``: 12 board views rendered through a known fisheye (400×300, ChArUco 7×5, 1.5 grey-level
@@ -41,17 +41,17 @@ from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from egoguide.hw.calibration.boards import BoardSpec  # noqa: E402
-from egoguide.hw.calibration.extrinsics import hand_eye, robot_world  # noqa: E402
-from egoguide.hw.calibration.fisheye import calibrate_fisheye, guess_camera  # noqa: E402
-from egoguide.hw.calibration.latency import (  # noqa: E402
+from egoguide.calibration.boards import BoardSpec  # noqa: E402
+from egoguide.calibration.extrinsics import hand_eye, robot_world  # noqa: E402
+from egoguide.calibration.fisheye import calibrate_fisheye, guess_camera  # noqa: E402
+from egoguide.calibration.latency import (  # noqa: E402
     board_angular_speed,
     estimate_delay,
     image_motion,
     pose_angular_speed,
 )
-from egoguide.hw.calibration.pose import board_pose, inv, pose_diff  # noqa: E402
-from egoguide.hw.calibration.synthetic import (  # noqa: E402
+from egoguide.calibration.pose import board_pose, inv, pose_diff  # noqa: E402
+from egoguide.calibration.synthetic import (  # noqa: E402
     BoardRenderer,
     board_poses_in_view,
     calibration_views,
@@ -62,7 +62,7 @@ from egoguide.hw.calibration.synthetic import (  # noqa: E402
     rotation,
     views_of_still_board,
 )
-from egoguide.hw.camera_model import FisheyeCamera, PinholeCamera  # noqa: E402
+from egoguide.common.camera_model import FisheyeCamera, PinholeCamera  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results" / "calibration.json"
 
@@ -172,9 +172,9 @@ def latency(seed: int, delay_s: float) -> dict[str, float]:
 
 
 def dashboard() -> dict[str, float]:
+    from egoguide.hw.testing import Scene
     from egoguide.workstation.dashboard import DashboardConfig
     from egoguide.workstation.dashboard.service import DashboardService
-    from egoguide.workstation.synthetic import Scene
 
     svc = DashboardService(DashboardConfig(enabled=True))
     frames = list(Scene().frames(200))

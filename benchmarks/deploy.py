@@ -45,12 +45,12 @@ from typing import Any
 import lcm
 import numpy as np
 
-from egoguide.hw.robot.sim import SimRobot
 from egoguide.protocol import channels
 from egoguide.protocol.messages import RobotCommand, RobotTarget
 from egoguide.protocol.transport.lcm import LcmTransport
 from egoguide.protocol.types import Pose
-from egoguide.workstation.deploy.bridge import BridgeConfig, RobotBridge
+from egoguide.sim.robot import SimRobot
+from egoguide.workstation.control.bridge import BridgeConfig, RobotBridge
 
 RESULTS = Path(__file__).resolve().parent / "results" / "deploy.json"
 KEY = bytes(range(32))
@@ -221,9 +221,10 @@ class RunnerHarness:
     def __init__(self, url: str, ckpt: str = "oracle", size: int = 64) -> None:
         import socket
 
-        from egoguide.workstation.deploy.clock import RealClock
-        from egoguide.workstation.deploy.runner import PolicyRunner, RunnerConfig, sim_ego_calibration
-        from egoguide.workstation.deploy.sources import StreamFeed
+        from egoguide.sim.robot import ego_calibration
+        from egoguide.workstation.control.clock import RealClock
+        from egoguide.workstation.control.runner import PolicyRunner, RunnerConfig
+        from egoguide.workstation.control.sources import StreamFeed
 
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.bind(("127.0.0.1", 0))
@@ -234,8 +235,8 @@ class RunnerHarness:
                                subscribe=re.escape(channels.ROBOT_COMMAND))
         self.rt = LcmTransport(url, lc=shared, key=KEY, sender="policy-runner", clock="bridge",
                                subscribe=re.escape(channels.ROBOT_STATE))
-        self.robot = SimRobot({"control_hz": 100.0, "cameras": [], "seed": 3})
-        self.bridge = RobotBridge(self.robot, self.bt, BridgeConfig(sim_link=f"127.0.0.1:{port}"), keyed=True)
+        self.robot = SimRobot({"control_hz": 100.0, "cameras": [], "seed": 3, "link": f"127.0.0.1:{port}"})
+        self.bridge = RobotBridge(self.robot, self.bt, BridgeConfig(), keyed=True)
         self.bridge.start()
         self._stop = False
         self.thread = threading.Thread(target=self.bridge.run, kwargs={"should_stop": lambda: self._stop},
@@ -245,7 +246,7 @@ class RunnerHarness:
         self.wrist = StreamFeed(base + "&camera=wrist", "wrist")
         self.ego = StreamFeed(base + "&camera=ego", "ego")
         if ckpt == "oracle":
-            from egoguide.workstation.deploy.oracle import OraclePolicy
+            from egoguide.sim.oracle import OraclePolicy
 
             policy: Any = OraclePolicy(lambda: self.robot.world, lock=self.robot.lock, max_speed_m_s=0.25)
         else:
@@ -256,7 +257,7 @@ class RunnerHarness:
             torch.set_num_threads(1)
             policy = load_policy(ckpt)
         self.runner = PolicyRunner(policy, self.rt, RealClock(), self.wrist, self.ego,
-                                   np.asarray(sim_ego_calibration().T_ref_cam), RunnerConfig(task="pick_cube"))
+                                   np.asarray(ego_calibration().T_ref_cam), RunnerConfig(task="pick_cube"))
         end = time.monotonic() + 5
         while (self.wrist.latest() is None or self.ego.latest() is None) and time.monotonic() < end:
             time.sleep(0.02)

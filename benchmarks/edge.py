@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from egoguide.hw.emulate_cli import write_rig_config
+from egoguide.hw.emulate import write_rig_config
 from egoguide.hw.headset import Trajectory
 from egoguide.protocol import EdgeFrame, Missing
 from egoguide.protocol.transport import open_transport

@@ -13,7 +13,7 @@
     occlusion phases shaded.
 
 Every evaluation uses the same layouts for every method (``--seed``). Collection (``cli.collect``),
-training (``workstation.policy.train``) and evaluation (``workstation.deploy.eval``) are the project's
+training (``workstation.policy.train``) and evaluation (``sim.eval``) are the project's
 own code paths; nothing here is specific to the benchmark except the schedule.
 
 Results go to benchmarks/results/paper_tables.json (+ .md, + paper_tables_alpha.png) after every
@@ -164,7 +164,7 @@ def markdown(doc: dict[str, Any]) -> str:
 # --- stages ----------------------------------------------------------------------------------------
 def collect_to(tables: Tables, work: Path, task: str, mode: str, n: int, p: dict[str, Any]) -> Path:
     """Grow the (task, mode) store to ``n`` episodes (appending a session)."""
-    from egoguide.cli.collect import CollectConfig, collect
+    from egoguide.sim.collect import CollectConfig, collect
     from egoguide.workstation.store import Store
 
     out = work / "data" / f"{task}-{mode}"
@@ -239,12 +239,12 @@ def train_run(tables: Tables, key: str, kind: str, data: Path, run: Path, p: dic
 
 
 def evaluate_run(run: Path, task: str, p: dict[str, Any], method: str, trace: bool = False) -> Any:
-    from egoguide.workstation.deploy.eval import EvalConfig, evaluate
-    from egoguide.workstation.deploy.runner import load_policy_spec, policy_info
+    from egoguide.sim.eval import EvalConfig, evaluate
+    from egoguide.workstation.control.runner import load_policy_spec, policy_info
 
     cfg = EvalConfig(task=task, trials=p["trials"], seed=p["seed"], time_limit_s=p["time_limit_s"],
                      camera_size=p["image_size"], control_hz=p["control_hz"], store=p.get("rollout_store", ""))
-    policy = load_policy_spec(str(run), "cpu", p["seed"])
+    policy, _ = load_policy_spec(str(run), "cpu", p["seed"])
     return evaluate(policy, cfg, method, trace=trace, policy_meta=policy_info(policy, str(run)),
                     progress=lambda t: log.info("  %s trial %d: %s (progress %.2f, %.1f s wall)", method, t.index,
                                                 t.termination, t.progress, t.wall_s))
@@ -363,7 +363,7 @@ def ego_table(tables: Tables, work: Path, p: dict[str, Any]) -> None:
                 d["alpha_trace"] = {"trial": tr.index, **r.traces[k]}
         tables.doc["ego"][kind] = d
         tables.save()
-    from egoguide.workstation.deploy.eval import same_layouts
+    from egoguide.sim.eval import same_layouts
 
     if len(results) == len(METHODS):
         tables.doc["ego"]["same_layouts"] = same_layouts(list(results.values()))

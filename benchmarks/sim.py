@@ -44,9 +44,9 @@ from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from egoguide.hw.geometry import matrix_to_quat  # noqa: E402
-from egoguide.hw.sim import TASKS, World  # noqa: E402
-from egoguide.hw.sim.demonstrator import (  # noqa: E402
+from egoguide.common.geometry import matrix_to_quat  # noqa: E402
+from egoguide.sim import TASKS, World  # noqa: E402
+from egoguide.sim.demonstrator import (  # noqa: E402
     Collector,
     Episode,
     GuidedStarts,
@@ -219,11 +219,11 @@ def bench_collect(quick: bool = False) -> dict[str, Any]:
     """``egoguide sim collect`` end to end (simulator -> EdgeFrames with JPEGs -> recorder -> store ->
     filters; guided: every candidate start scored by the guidance engine, memories grown from the
     accepted episodes): episodes per minute in each mode, then the coverage of the two stored datasets
-    (``egoguide.cli.collect.dataset_coverage``: one fresh engine measures both)."""
+    (``egoguide.sim.collect.dataset_coverage``: one fresh engine measures both)."""
     import logging
     import tempfile
 
-    from egoguide.cli.collect import CollectConfig, collect, dataset_coverage
+    from egoguide.sim.collect import CollectConfig, collect, dataset_coverage
 
     logging.getLogger("egoguide.workstation").setLevel(logging.WARNING)
     n = 8 if quick else 30

@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from egoguide.hw.testing import FRAME_NS, Scene, SceneConfig
 from egoguide.protocol import decode_envelope, encode
 from egoguide.protocol.transport import open_transport
 from egoguide.workstation.filters import FilterConfig, evaluate
@@ -50,7 +51,6 @@ from egoguide.workstation.ingest import Ingest
 from egoguide.workstation.recorder import Recorder, RecorderConfig
 from egoguide.workstation.sessionlog import SessionLog
 from egoguide.workstation.store import Store, StoreConfig
-from egoguide.workstation.synthetic import FRAME_NS, Scene, SceneConfig
 
 RESULTS = Path(__file__).resolve().parent / "results" / "store.json"
 W, H = 640, 480

@@ -313,8 +313,8 @@ class Demo:
 
     # -- set-up ---------------------------------------------------------------------------------
     def prepare(self) -> None:
-        from egoguide.hw.emulate_cli import write_rig_config
-        from egoguide.hw.sim.tasks import TASKS
+        from egoguide.hw.emulate import write_rig_config
+        from egoguide.sim.tasks import TASKS
 
         a = self.a
         if a.task not in TASKS:

@@ -1,14 +1,11 @@
 """The ``egoguide`` command. Subcommands live next to the code they drive and are imported lazily,
 so ``egoguide edge run`` on a Pi never imports torch and a missing extra gives a clear message.
 
-``COMMANDS`` maps a name to ``(module, help)`` or ``(module, help, extensions)``. ``module`` defines
-``register(subparsers)`` and adds the command's parser (with ``func`` set). ``extensions`` is a tuple of
-further modules that add subcommands to that command's group without the group's module importing
-them -- so a group in ``hw`` can gain a subcommand that needs ``edge`` and ``workstation`` (which ``hw``
-must not import), e.g. ``egoguide sim collect`` from ``egoguide.cli.collect``. Each extension defines
-``extend(group_subparsers)``, called with the subparsers action of the command's parser after its
-module registered it; an extension that cannot be imported (a missing extra) is left out and the group
-works without it.
+One way to add a command: a package's ``cli.py`` defines ``register(subparsers)``, which adds the
+command's parser(s) and sets ``func`` on each; ``COMMANDS`` below names the module. A module may add
+several top-level commands (``egoguide.workstation.cli`` adds ``workstation``, ``dataset`` and
+``replay``); it is imported once. Flags mean the same everywhere: ``--config FILE`` (a TOML file),
+``--out PATH`` (what the command writes), ``--json`` (machine-readable output), ``--seed N``.
 """
 
 from __future__ import annotations
@@ -18,26 +15,23 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-# name -> (module that defines ``register(subparsers)``, one-line help[, extension modules]). Each module
-# adds its own parser(s) and sets ``func`` on them (extensions: see the module docstring). Order here is
-# the order in ``--help``.
-COMMANDS: dict[str, tuple[str, str] | tuple[str, str, tuple[str, ...]]] = {
+# name -> (module that defines ``register(subparsers)``, one-line help). Order here is the order in ``--help``.
+COMMANDS: dict[str, tuple[str, str]] = {
     "version": ("egoguide.cli.basic", "print the package and protocol versions"),
     "protocol": ("egoguide.cli.basic", "decode and pretty-print a message; print the spec version"),
-    "fuzz": ("egoguide.protocol.fuzz", "fuzz every decoder (coverage-guided with atheris where installed)"),
+    "fuzz": ("egoguide.protocol.cli", "fuzz every decoder (coverage-guided with atheris where installed)"),
     "train": ("egoguide.workstation.policy.cli", "train a policy: base (Wrist-Only), direct (Wrist+Ego) or gerp"),
-    "robot-bridge": ("egoguide.workstation.deploy.bridge", "the robot bridge: safety limits, watchdog, auth"),
-    "deploy": ("egoguide.workstation.deploy.runner", "the 10 Hz policy runner: policy -> timed targets -> bridge"),
-    "eval": ("egoguide.workstation.deploy.eval", "evaluate policies in simulation: success rate / task progress"),
+    "robot-bridge": ("egoguide.workstation.control.cli", "the robot bridge: safety limits, watchdog, auth"),
+    "deploy": ("egoguide.workstation.control.cli", "the 10 Hz policy runner: policy -> timed targets -> bridge"),
+    "eval": ("egoguide.sim.cli", "evaluate policies in simulation: success rate / task progress"),
     "edge": ("egoguide.edge.cli", "the Raspberry Pi edge service: capture, merge and stream"),
-    "emulate": ("egoguide.hw.emulate_cli", "emulated headset, encoder, or a whole rig on loopback"),
-    "calibrate": ("egoguide.hw.calibrate_cli", "calibration: gripper encoder, fisheye intrinsics, hand-eye, egocentric camera, latency"),
+    "emulate": ("egoguide.hw.cli", "emulated headset, encoder, or a whole rig on loopback"),
+    "calibrate": ("egoguide.calibration.cli", "calibration: gripper encoder, fisheye intrinsics, hand-eye, egocentric camera, latency"),
     "workstation": ("egoguide.workstation.cli", "the workstation daemon: ingest, record, filter, store"),
     "dataset": ("egoguide.workstation.cli", "dataset tools: list, stats, filter, export (LeRobot), verify"),
     "replay": ("egoguide.workstation.cli", "feed a session log through the real recording pipeline"),
     "guidance": ("egoguide.workstation.guidance.cli", "guidance encoders and memories: check, inspect, rebuild"),
-    "sim": ("egoguide.hw.sim.cli", "the simulated world: tasks, snapshots, a simulated person at the headset",
-            ("egoguide.cli.collect",)),
+    "sim": ("egoguide.sim.cli", "the simulated world: tasks, snapshots, a simulated person at the headset"),
     "demo": ("egoguide.cli.demo", "the whole system on this machine: simulated person, edge, workstation"),
 }
 
@@ -63,22 +57,6 @@ class _LazyGroup:
         mod.register(self.sub)
         self.done.add(module)
 
-    def extend(self, name: str, modules: tuple[str, ...]) -> None:
-        """Let each of ``modules`` add subcommands to the group ``name`` (its ``extend(subparsers)``)."""
-        parser = self.sub.choices.get(name)
-        if parser is None or name in self.failed:
-            return
-        group = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
-        if group is None:
-            raise RuntimeError(f"egoguide {name} has no subcommands to extend")
-        for module in modules:
-            try:
-                mod = importlib.import_module(module)
-            except ImportError as e:  # a missing extra: the group works without this subcommand
-                self.failed[f"{name} ({module})"] = f"{e}"
-                continue
-            mod.extend(group)
-
 
 def _unavailable(name: str, e: ImportError) -> int:
     print(f"egoguide {name}: needs a package that is not installed ({e}).\n"
@@ -96,10 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     group = _LazyGroup(sub)
-    for name, (module, help_, *more) in COMMANDS.items():
+    for name, (module, help_) in COMMANDS.items():
         group.load(name, module, help_)
-        if more:
-            group.extend(name, more[0])
     return parser
 
 

@@ -41,7 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_check(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from .config import ConfigError, load_config
+    from egoguide.edge.config import ConfigError, load_config
 
     try:
         cfg = load_config(args.config)
@@ -54,13 +54,12 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from egoguide.common.registry import DeviceError
+    from egoguide.common.service import Service
+    from egoguide.edge.config import ConfigError, load_config
+    from egoguide.edge.service import EdgeService
     from egoguide.protocol import load_key
     from egoguide.protocol.transport import TransportError
-
-    from ..hw.registry import DeviceError
-    from ..hw.service import Service
-    from .config import ConfigError, load_config
-    from .service import EdgeService
 
     try:
         cfg = load_config(args.config)

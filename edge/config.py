@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from egoguide.edge.merge import MergeConfig
+from egoguide.edge.webconfig import WebSection
 from egoguide.protocol.channels import (
     EDGE_CONTROL_PORT,
     EDGE_FRAME_PORT,
@@ -17,9 +19,6 @@ from egoguide.protocol.channels import (
     HEADSET_GUIDANCE_PORT,
     HEADSET_PORT,
 )
-
-from .merge import MergeConfig
-from .webconfig import WebSection
 
 log = logging.getLogger(__name__)
 

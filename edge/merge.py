@@ -34,10 +34,9 @@ from typing import Any
 
 import numpy as np
 
+from egoguide.common.geometry import interpolate_pose
+from egoguide.common.ringbuffer import TimeRing
 from egoguide.protocol import EdgeFrame, HeadsetPacket, Image, Missing, Pose
-
-from ..hw.geometry import interpolate_pose
-from ..hw.ringbuffer import TimeRing
 
 Sample = tuple[int, HeadsetPacket]
 IMAGE_STREAM_STALE_NS = 500_000_000  # no head image taken within this long: the image stream has stopped

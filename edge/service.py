@@ -29,6 +29,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from egoguide.common.ringbuffer import rate_from_times
+from egoguide.common.service import ErrorCounter
+from egoguide.edge.config import EdgeConfig, parse_hostport
+from egoguide.edge.merge import Merger
+from egoguide.hw.camera import CameraStream, JpegEncoder, open_camera
+from egoguide.hw.headset import HeadsetLink, HeadsetLinkConfig
+from egoguide.hw.rotary import CalibrationError, GripperCalibration, RotarySampler, open_rotary
 from egoguide.protocol import (
     DeviceInfo,
     DeviceStatus,
@@ -41,14 +48,6 @@ from egoguide.protocol import (
 )
 from egoguide.protocol.clocksync import TimeSyncServer
 from egoguide.protocol.transport import open_transport
-
-from ..hw.camera import CameraStream, JpegEncoder, open_camera
-from ..hw.headset import HeadsetLink, HeadsetLinkConfig
-from ..hw.ringbuffer import rate_from_times
-from ..hw.rotary import CalibrationError, GripperCalibration, RotarySampler, open_rotary
-from ..hw.service import ErrorCounter
-from .config import EdgeConfig, parse_hostport
-from .merge import Merger
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +64,7 @@ class _Locked:
 
 def _camera_delay(path: str) -> int:
     """The latency file's camera delay in ns (0 without one); an unusable file is logged, not fatal."""
-    from ..hw.calibration.latency import camera_delay_ns
+    from egoguide.common.latency_file import camera_delay_ns
 
     try:
         ns = camera_delay_ns(path)
@@ -155,7 +154,7 @@ class EdgeService:
                 clock_jump_ms=cfg.headset.clock_jump_ms, stale_s=cfg.headset.stale_s, sender=cfg.edge.sender)
             transport = None
             if cfg.web.enabled:  # the WebXR page: its WebSocket joins the link's UDP socket
-                from .webserver import start_headset_web
+                from egoguide.edge.webserver import start_headset_web
                 self.web, transport = start_headset_web(cfg.web, self.key, hcfg)
             self.headset = HeadsetLink(hcfg, self.key, transport=transport).start()
         except BaseException:

@@ -26,6 +26,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
+from egoguide.edge.pairing import Session
 from egoguide.protocol import (
     DEFAULT_LIMITS,
     AuthError,
@@ -38,8 +39,6 @@ from egoguide.protocol import (
 from egoguide.protocol.auth import ReplayWindow
 from egoguide.protocol.transport import Received, Transport, TransportStats
 from egoguide.protocol.transport.common import RateLimitedLog, TransportError, record_error
-
-from .pairing import Session
 
 log = logging.getLogger(__name__)
 

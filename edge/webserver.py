@@ -28,13 +28,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from egoguide.edge.config import parse_hostport
+from egoguide.edge.pairing import BAD_HELLO, NOT_PAIRED, REPLACED, Pairing, PairingConfig, PairingRefused
+from egoguide.edge.tls import ensure_self_signed, page_addresses, server_context
+from egoguide.edge.webconfig import WebSection
+from egoguide.edge.weblink import HeadsetMux, WebSocketTransport
 from egoguide.protocol import DEFAULT_LIMITS, DeviceInfo, Limits, OversizeError, ProtocolError
-
-from .config import parse_hostport
-from .pairing import BAD_HELLO, NOT_PAIRED, REPLACED, Pairing, PairingConfig, PairingRefused
-from .tls import ensure_self_signed, page_addresses, server_context
-from .webconfig import WebSection
-from .weblink import HeadsetMux, WebSocketTransport
 
 log = logging.getLogger(__name__)
 # websockets logs every HTTP response and connection at INFO; our own lines say what matters.
@@ -117,7 +116,7 @@ class HeadsetWebServer:
     def _tls(self) -> None:
         if self.cfg.tls == "off":
             return
-        from .tls import fingerprint
+        from egoguide.edge.tls import fingerprint
 
         if self.cfg.cert_file:
             cert, key = Path(self.cfg.cert_file), Path(self.cfg.key_file)

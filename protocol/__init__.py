@@ -7,8 +7,8 @@ This package imports nothing else of EgoGuide. Public entry points::
     msg = decode(data, key=None)        # a message dataclass, or ProtocolError
 """
 
-from .auth import ReplayWindow, generate_key, load_key
-from .codec import (
+from egoguide.protocol.auth import ReplayWindow, generate_key, load_key
+from egoguide.protocol.codec import (
     PROTOCOL_MAJOR,
     PROTOCOL_MINOR,
     SPEC_VERSION,
@@ -19,7 +19,7 @@ from .codec import (
     encode,
     new_epoch,
 )
-from .errors import (
+from egoguide.protocol.errors import (
     AuthError,
     FieldError,
     FragmentError,
@@ -34,9 +34,9 @@ from .errors import (
     UnknownTypeError,
     VersionError,
 )
-from .exumi import format_exumi, is_exumi, parse_exumi
-from .limits import DEFAULT_LIMITS, Limits
-from .messages import (
+from egoguide.protocol.exumi import format_exumi, is_exumi, parse_exumi
+from egoguide.protocol.limits import DEFAULT_LIMITS, Limits
+from egoguide.protocol.messages import (
     MESSAGE_TYPES,
     Buttons,
     DeviceInfo,
@@ -54,7 +54,7 @@ from .messages import (
     TimeSyncReply,
     TimeSyncRequest,
 )
-from .types import Image, Pose, jpeg_size
+from egoguide.protocol.types import Image, Pose, jpeg_size
 
 __all__ = [
     "PROTOCOL_MAJOR", "PROTOCOL_MINOR", "SPEC_VERSION", "Encoder", "Envelope", "decode", "decode_envelope",

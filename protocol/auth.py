@@ -14,7 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from .errors import ReplayError
+from egoguide.protocol.errors import ReplayError
 
 
 def load_key(path: str | os.PathLike[str]) -> bytes:

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from .messages import TimeSyncReply, TimeSyncRequest
+from egoguide.protocol.messages import TimeSyncReply, TimeSyncRequest
 
 log = logging.getLogger(__name__)
 

@@ -25,7 +25,7 @@ from typing import Any
 
 import msgpack
 
-from .errors import (
+from egoguide.protocol.errors import (
     AuthError,
     FieldError,
     OversizeError,
@@ -34,9 +34,9 @@ from .errors import (
     UnknownTypeError,
     VersionError,
 )
-from .limits import DEFAULT_LIMITS, Limits
-from .messages import MESSAGE_TYPES
-from .schema import BLOB_PLACEHOLDER
+from egoguide.protocol.limits import DEFAULT_LIMITS, Limits
+from egoguide.protocol.messages import MESSAGE_TYPES
+from egoguide.protocol.schema import BLOB_PLACEHOLDER
 
 PROTOCOL_MAJOR = 1
 PROTOCOL_MINOR = 0

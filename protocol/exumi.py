@@ -19,10 +19,10 @@ from __future__ import annotations
 
 import re
 
-from .errors import OversizeError, TextFormatError
-from .limits import DEFAULT_LIMITS, Limits
-from .messages import HeadsetPacket
-from .types import Pose, pose_from_wire
+from egoguide.protocol.errors import OversizeError, TextFormatError
+from egoguide.protocol.limits import DEFAULT_LIMITS, Limits
+from egoguide.protocol.messages import HeadsetPacket
+from egoguide.protocol.types import Pose, pose_from_wire
 
 EXUMI_PORT = 12346
 MAX_TEXT = 256

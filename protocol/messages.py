@@ -10,8 +10,8 @@ import enum
 from dataclasses import dataclass, field
 from typing import Any
 
-from .schema import build_codec, one_of, register_struct, rng, wire_encoder
-from .types import Image, Pose
+from egoguide.protocol.schema import build_codec, one_of, register_struct, rng, wire_encoder
+from egoguide.protocol.types import Image, Pose
 
 MESSAGE_TYPES: dict[str, type] = {}
 

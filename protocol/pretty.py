@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from .schema import _unwrap_optional, fields_of
-from .types import Image, Pose
+from egoguide.protocol.schema import _unwrap_optional, fields_of
+from egoguide.protocol.types import Image, Pose
 
 
 def to_jsonable(v: Any, images: str = "base64") -> Any:

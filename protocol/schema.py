@@ -33,10 +33,10 @@ from typing import Any
 
 import numpy as np
 
-from . import types as _types
-from .errors import FieldError, ImageError, NonFiniteError, OversizeError
-from .limits import DEFAULT_LIMITS, Limits
-from .types import (
+from egoguide.protocol import types as _types
+from egoguide.protocol.errors import FieldError, ImageError, NonFiniteError, OversizeError
+from egoguide.protocol.limits import DEFAULT_LIMITS, Limits
+from egoguide.protocol.types import (
     Image,
     Pose,
     array_from_wire,

@@ -22,8 +22,15 @@ from typing import Any
 
 import numpy as np
 
-from .errors import FieldError, ImageError, NonFiniteError, OversizeError, ProtocolError, QuaternionError
-from .limits import DEFAULT_LIMITS, Limits
+from egoguide.protocol.errors import (
+    FieldError,
+    ImageError,
+    NonFiniteError,
+    OversizeError,
+    ProtocolError,
+    QuaternionError,
+)
+from egoguide.protocol.limits import DEFAULT_LIMITS, Limits
 
 _INF = math.inf
 _NINF = -math.inf

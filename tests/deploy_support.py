@@ -9,9 +9,9 @@ from typing import Any
 
 import numpy as np
 
-from egoguide.workstation.deploy.eval import EvalConfig, SimCell
-from egoguide.workstation.deploy.runner import PolicyRunner, RunnerConfig
-from egoguide.workstation.deploy.sources import WorldFeed
+from egoguide.sim.eval import EvalConfig, SimCell
+from egoguide.workstation.control.runner import PolicyRunner, RunnerConfig
+from egoguide.workstation.control.sources import WorldFeed
 
 _CKPTS: dict[str, Path] = {}
 

@@ -8,10 +8,10 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from egoguide.hw.testing import FRAME_NS, Scene, SceneConfig
 from egoguide.workstation.filters import FilterConfig
 from egoguide.workstation.recorder import Recorder, RecorderConfig
 from egoguide.workstation.store import Store, StoreConfig
-from egoguide.workstation.synthetic import FRAME_NS, Scene, SceneConfig
 
 
 def main(mnt: Path) -> dict:

@@ -14,10 +14,10 @@ from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
+from egoguide.hw.testing import FRAME_NS
 from egoguide.protocol.transport import open_transport
 from egoguide.workstation.config import from_dict
 from egoguide.workstation.daemon import WorkstationDaemon
-from egoguide.workstation.synthetic import FRAME_NS
 
 
 def free_udp_port() -> int:

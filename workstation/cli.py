@@ -119,7 +119,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 # ---- helpers ------------------------------------------------------------------------------------
 
 def _config(path: str | None):
-    from .config import WorkstationConfig, load
+    from egoguide.workstation.config import WorkstationConfig, load
 
     return load(path) if path else WorkstationConfig()
 
@@ -135,7 +135,7 @@ def _store_root(args: argparse.Namespace) -> Path:
 
 
 def _open_store(args: argparse.Namespace, readonly: bool = True):
-    from .store import Store
+    from egoguide.workstation.store import Store
 
     root = _store_root(args)
     if not (root / "catalog.sqlite").exists():
@@ -177,8 +177,8 @@ def _parse_value(text: str) -> Any:
 # ---- commands -----------------------------------------------------------------------------------
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .config import load
-    from .daemon import WorkstationDaemon
+    from egoguide.workstation.config import load
+    from egoguide.workstation.daemon import WorkstationDaemon
 
     try:
         cfg = load(args.config) if args.config else _config(None)
@@ -204,7 +204,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_check_config(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
-    from .config import load
+    from egoguide.workstation.config import load
 
     try:
         cfg = load(args.config)
@@ -235,7 +235,7 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 
 def cmd_stats(args: argparse.Namespace) -> int:
-    from .dataset import stats as S
+    from egoguide.workstation.dataset import stats as S
 
     store = _open_store(args)
     by = [b.strip() for b in args.by.split(",") if b.strip()]
@@ -254,7 +254,7 @@ def cmd_stats(args: argparse.Namespace) -> int:
 def cmd_filter(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
-    from .filters import FilterConfig, evaluate
+    from egoguide.workstation.filters import FilterConfig, evaluate
 
     cfg = _config(args.config)
     fd = asdict(cfg.filters)
@@ -294,7 +294,7 @@ def cmd_filter(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from .dataset.lerobot import ExportConfig, export_lerobot
+    from egoguide.workstation.dataset.lerobot import ExportConfig, export_lerobot
 
     store = _open_store(args)
     rows = _rows(store, args) if args.include_rejected else _rows(store, args, accepted=True)
@@ -327,7 +327,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from .replay import replay
+    from egoguide.workstation.replay import replay
 
     try:
         cfg = _config(args.config)
@@ -343,7 +343,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         return 1
     print(f"replayed {res.events} events ({res.bad} bad) from {len(res.files)} file(s), "
           f"{res.log_span_s:.1f} s of log in {res.wall_s:.1f} s, into {cfg.store_path}")
-    from .store import Store
+    from egoguide.workstation.store import Store
 
     store = Store(cfg.store_path, readonly=True)
     for eid in res.episodes:

@@ -11,10 +11,10 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from .dashboard.config import DashboardConfig
-from .filters import FilterConfig
-from .recorder import RecorderConfig, RigInfo
-from .store import StoreConfig
+from egoguide.workstation.dashboard.config import DashboardConfig
+from egoguide.workstation.filters import FilterConfig
+from egoguide.workstation.recorder import RecorderConfig, RigInfo
+from egoguide.workstation.store import StoreConfig
 
 DEFAULT_STATE_DIR = "/var/lib/egoguide"
 

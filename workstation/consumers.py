@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 from egoguide.protocol import EdgeFrame
 
 if TYPE_CHECKING:
-    from .store import Episode, Store
+    from egoguide.workstation.store import Episode, Store
 
 log = logging.getLogger(__name__)
 

@@ -19,19 +19,18 @@ from collections import deque
 from dataclasses import replace
 from typing import Any
 
-from egoguide.hw.service import Service
+from egoguide.common.service import Service
 from egoguide.protocol import Envelope, Guidance, TaskList, encode, load_key
 from egoguide.protocol.channels import channel_for
 from egoguide.protocol.clocksync import TimeSyncClient, TimeSyncServer
 from egoguide.protocol.transport import Transport, TransportError, open_transport
 from egoguide.protocol.transport.udp import UdpTransport
-
-from .config import WorkstationConfig
-from .consumers import ConsumerContext, FrameConsumer, load_consumer
-from .ingest import Ingest
-from .recorder import Recorder
-from .sessionlog import SessionLog
-from .store import Store
+from egoguide.workstation.config import WorkstationConfig
+from egoguide.workstation.consumers import ConsumerContext, FrameConsumer, load_consumer
+from egoguide.workstation.ingest import Ingest
+from egoguide.workstation.recorder import Recorder
+from egoguide.workstation.sessionlog import SessionLog
+from egoguide.workstation.store import Store
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +74,7 @@ class WorkstationDaemon:
             load_consumer(c["factory"], {**{k: v for k, v in c.items() if k not in ("factory", "options")},
                                          **c.get("options", {})}) for c in cfg.consumers)]
         if cfg.dashboard.enabled:  # the web dashboard: a consumer that also reads the daemon's state
-            from .dashboard import DashboardService
+            from egoguide.workstation.dashboard import DashboardService
 
             self.consumers.append(DashboardService(cfg.dashboard, daemon=self))
         self.recorder = Recorder(self.store, cfg.recorder, cfg.filters, on_event=self._on_event,

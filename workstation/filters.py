@@ -26,10 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from egoguide.hw.geometry import quat_angle
+from egoguide.common.geometry import quat_angle
 from egoguide.protocol import Missing
-
-from .store.episode import Episode, decode_jpeg
+from egoguide.workstation.store.episode import Episode, decode_jpeg
 
 log = logging.getLogger(__name__)
 

@@ -19,10 +19,9 @@ from typing import Any
 from egoguide.protocol import DeviceStatus, EdgeFrame, Envelope, encode
 from egoguide.protocol.channels import channel_for
 from egoguide.protocol.clocksync import ClockSyncEstimator
-
-from .consumers import FrameConsumer
-from .recorder import Recorder
-from .sessionlog import SessionLog
+from egoguide.workstation.consumers import FrameConsumer
+from egoguide.workstation.recorder import Recorder
+from egoguide.workstation.sessionlog import SessionLog
 
 log = logging.getLogger(__name__)
 

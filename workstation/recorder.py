@@ -28,10 +28,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from egoguide.protocol import EdgeFrame, RecorderEvent
-
-from .consumers import FrameConsumer
-from .filters import Decision, FilterConfig, LiveMetrics, MetricsWorker, evaluate
-from .store import Episode, EpisodeRow, EpisodeWriter, Store, StoreFullError
+from egoguide.workstation.consumers import FrameConsumer
+from egoguide.workstation.filters import Decision, FilterConfig, LiveMetrics, MetricsWorker, evaluate
+from egoguide.workstation.store import Episode, EpisodeRow, EpisodeWriter, Store, StoreFullError
 
 log = logging.getLogger(__name__)
 

@@ -13,12 +13,11 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from egoguide.protocol import ProtocolError, decode_envelope, load_key
-
-from .config import WorkstationConfig
-from .ingest import Ingest
-from .recorder import Recorder
-from .sessionlog import read_events, session_files, session_name
-from .store import Store
+from egoguide.workstation.config import WorkstationConfig
+from egoguide.workstation.ingest import Ingest
+from egoguide.workstation.recorder import Recorder
+from egoguide.workstation.sessionlog import read_events, session_files, session_name
+from egoguide.workstation.store import Store
 
 log = logging.getLogger(__name__)
 

@@ -6,22 +6,22 @@
     jpeg = JpegEncoder(quality=80).encode(frame.image)   # protocol Image
 
 Backends: ``v4l2://DEVICE`` (OpenCV/V4L2), ``video://FILE`` (plays a file), ``synthetic://`` (a moving
-scene). The simulated world adds its own with ``CAMERAS.register("sim", "egoguide.hw.sim.camera:open_sim")``
+scene). The simulated world adds its own with ``CAMERAS.register("sim", "egoguide.sim.camera:open_sim")``
 (a factory taking a ``DeviceURL`` and returning a ``Camera``) or the ``egoguide.camera`` entry-point group.
 """
 
 from __future__ import annotations
 
-from ..registry import DeviceURL, Registry
-from .base import Camera, CameraError, CameraFrame
-from .jpeg import JpegEncoder, decode_jpeg
-from .stream import CameraStream
+from egoguide.common.registry import DeviceURL, Registry
+from egoguide.hw.camera.base import Camera, CameraError, CameraFrame
+from egoguide.hw.camera.jpeg import JpegEncoder, decode_jpeg
+from egoguide.hw.camera.stream import CameraStream
 
 CAMERAS: Registry[Camera] = Registry("camera", {
     "v4l2": "egoguide.hw.camera.opencv:open_v4l2",
     "video": "egoguide.hw.camera.opencv:open_video",
     "synthetic": "egoguide.hw.camera.synthetic:open_synthetic",
-    "sim": "egoguide.hw.sim.devices:open_sim_camera",
+    "sim": "egoguide.sim.devices:open_sim_camera",
 }, needs={"v4l2": "opencv-python-headless", "video": "opencv-python-headless",
           "synthetic": "opencv-python-headless"})
 

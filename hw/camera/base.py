@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..registry import DeviceError
+from egoguide.common.registry import DeviceError
 
 
 class CameraError(DeviceError):

@@ -14,8 +14,8 @@ from __future__ import annotations
 import os
 import time
 
-from ..registry import BackendUnavailable, DeviceURL
-from .base import Camera, CameraError, CameraFrame
+from egoguide.common.registry import BackendUnavailable, DeviceURL
+from egoguide.hw.camera.base import Camera, CameraError, CameraFrame
 
 
 def _cv2():

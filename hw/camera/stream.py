@@ -7,12 +7,11 @@ import logging
 import threading
 import time
 
+from egoguide.common.registry import DeviceError
+from egoguide.common.ringbuffer import rate_from_times
+from egoguide.common.service import ErrorCounter
+from egoguide.hw.camera.base import Camera, CameraError, CameraFrame
 from egoguide.protocol import DeviceInfo
-
-from ..registry import DeviceError
-from ..ringbuffer import rate_from_times
-from ..service import ErrorCounter
-from .base import Camera, CameraError, CameraFrame
 
 log = logging.getLogger(__name__)
 

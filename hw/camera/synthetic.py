@@ -17,8 +17,8 @@ import time
 
 import numpy as np
 
-from ..registry import DeviceURL
-from .base import Camera, CameraError, CameraFrame
+from egoguide.common.registry import DeviceURL
+from egoguide.hw.camera.base import Camera, CameraError, CameraFrame
 
 # colour (BGR), x and y frequency (Hz), phase: two objects moving on smooth Lissajous paths
 _OBJECTS = (((0, 90, 230), 0.31, 0.23, 0.0), ((220, 120, 30), 0.17, 0.29, 2.0))

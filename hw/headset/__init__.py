@@ -3,9 +3,9 @@
 
 from __future__ import annotations
 
-from .emulator import HeadsetClock, HeadsetEmulator, HeadsetEmulatorConfig
-from .link import HeadsetLink, HeadsetLinkConfig, HeadsetStats
-from .trajectory import Trajectory
+from egoguide.hw.headset.emulator import HeadsetClock, HeadsetEmulator, HeadsetEmulatorConfig
+from egoguide.hw.headset.link import HeadsetLink, HeadsetLinkConfig, HeadsetStats
+from egoguide.hw.headset.trajectory import Trajectory
 
 __all__ = ["HeadsetLink", "HeadsetLinkConfig", "HeadsetStats", "HeadsetEmulator", "HeadsetEmulatorConfig",
            "HeadsetClock", "Trajectory"]

@@ -29,6 +29,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from egoguide.hw.headset.trajectory import Trajectory
 from egoguide.protocol import (
     Buttons,
     Guidance,
@@ -41,8 +42,6 @@ from egoguide.protocol import (
 )
 from egoguide.protocol.channels import EXUMI_PORT, HEADSET_GUIDANCE_PORT, HEADSET_PORT
 from egoguide.protocol.transport import open_transport
-
-from .trajectory import Trajectory
 
 log = logging.getLogger(__name__)
 
@@ -141,8 +140,8 @@ class HeadsetEmulator:
         self._cam: Any = None
         self._jpeg: Any = None
         if cfg.head_image_hz > 0 and not cfg.exumi:
-            from ..camera.jpeg import JpegEncoder
-            from ..camera.synthetic import SyntheticCamera
+            from egoguide.hw.camera.jpeg import JpegEncoder
+            from egoguide.hw.camera.synthetic import SyntheticCamera
 
             self._cam = SyntheticCamera(*cfg.head_image_size, seed=cfg.seed + 1)
             self._jpeg = JpegEncoder(quality=cfg.head_image_quality)

@@ -28,6 +28,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
+from egoguide.common.ringbuffer import TimeRing, rate_from_times
+from egoguide.common.service import ErrorCounter
 from egoguide.protocol import (
     DEFAULT_LIMITS,
     DeviceInfo,
@@ -46,9 +48,6 @@ from egoguide.protocol import (
 from egoguide.protocol.channels import EXUMI_PORT, HEADSET_GUIDANCE_PORT, HEADSET_PORT
 from egoguide.protocol.clocksync import ClockSyncConfig, ClockSyncEstimator, TimeSyncClient
 from egoguide.protocol.transport import open_transport
-
-from ..ringbuffer import TimeRing, rate_from_times
-from ..service import ErrorCounter
 
 log = logging.getLogger(__name__)
 

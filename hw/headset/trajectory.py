@@ -12,9 +12,8 @@ import math
 
 import numpy as np
 
+from egoguide.common.geometry import quat_mul, quat_normalize
 from egoguide.protocol import Pose
-
-from ..geometry import quat_mul, quat_normalize
 
 TAU = 2 * math.pi
 

@@ -18,11 +18,18 @@ import importlib
 from collections.abc import Mapping
 from typing import Any
 
-from .base import ArmState, Robot, RobotConfig, RobotConfigError, RobotError, config_from_dict
+from egoguide.hw.robot.base import (
+    ArmState,
+    Robot,
+    RobotConfig,
+    RobotConfigError,
+    RobotError,
+    config_from_dict,
+)
 
 # name -> (module, class)
 BACKENDS: dict[str, tuple[str, str]] = {
-    "sim": ("egoguide.hw.robot.sim", "SimRobot"),
+    "sim": ("egoguide.sim.robot", "SimRobot"),
     "flexiv": ("egoguide.hw.robot.flexiv", "FlexivRobot"),
     "ur": ("egoguide.hw.robot.ur", "URRobot"),
 }

@@ -23,10 +23,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from egoguide.hw.geometry import pose_to_matrix
+from egoguide.common.geometry import pose_to_matrix
+from egoguide.hw.robot.convert import PoseLike, as_pose
 from egoguide.protocol.types import Pose
-
-from .convert import PoseLike, as_pose
 
 
 class RobotError(RuntimeError):
@@ -145,6 +144,15 @@ class Robot(abc.ABC):
     config_class: ClassVar[type[RobotConfig]] = RobotConfig
     #: True for physical hardware: the bridge refuses to drive it without an authentication key.
     is_real: ClassVar[bool] = True
+
+    @classmethod
+    def runner_defaults(cls, link: str, image_size: int, fps: float) -> dict[str, Any]:
+        """What the policy runner uses for this kind of robot when its config leaves it open:
+        ``wrist_camera``, ``ego_camera`` (device URLs) and ``T_head`` (4x4, the fixed egocentric
+        camera in the base frame). A real arm has none (its cameras and calibration are the rig's);
+        a backend whose cameras come with it (the simulated one) says where they are. ``link`` is
+        the backend's own address for them (``deploy run --sim-link``)."""
+        return {}
 
     def __init__(self, config: RobotConfig | Mapping[str, Any] | None = None,
                  clock_ns: Callable[[], int] = time.monotonic_ns) -> None:

@@ -1,6 +1,6 @@
 """Pose representations the robot SDKs speak, to and from ours.
 
-Ours (protocol and ``hw.geometry``): position in metres, unit quaternion (x, y, z, w), Hamilton,
+Ours (protocol and ``common.geometry``): position in metres, unit quaternion (x, y, z, w), Hamilton,
 active, 4×4 matrices mapping tool-frame points into the base frame.
 
 - Flexiv RDK: ``[x, y, z, qw, qx, qy, qz]`` (metres, scalar-first quaternion), for
@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from egoguide.hw.geometry import matrix_to_pose, pose_to_matrix, quat_normalize
+from egoguide.common.geometry import matrix_to_pose, pose_to_matrix, quat_normalize
 from egoguide.protocol.types import Pose
 
 PoseLike = Pose | np.ndarray | Sequence[float]

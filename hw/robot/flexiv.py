@@ -38,10 +38,9 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from egoguide.hw.robot.base import ArmState, Robot, RobotConfig, RobotConfigError, RobotError, check_range
+from egoguide.hw.robot.convert import flexiv_to_pose, pose_to_flexiv
 from egoguide.protocol.types import Pose
-
-from .base import ArmState, Robot, RobotConfig, RobotConfigError, RobotError, check_range
-from .convert import flexiv_to_pose, pose_to_flexiv
 
 log = logging.getLogger(__name__)
 

@@ -28,11 +28,10 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from egoguide.hw.robot.base import ArmState, Robot, RobotConfig, RobotConfigError, RobotError, check_range
+from egoguide.hw.robot.convert import pose_to_ur, ur_to_pose
+from egoguide.hw.robot.robotiq import DEFAULT_PORT, GripperError, RobotiqConfig, RobotiqGripper
 from egoguide.protocol.types import Pose
-
-from .base import ArmState, Robot, RobotConfig, RobotConfigError, RobotError, check_range
-from .convert import pose_to_ur, ur_to_pose
-from .robotiq import DEFAULT_PORT, GripperError, RobotiqConfig, RobotiqGripper
 
 log = logging.getLogger(__name__)
 

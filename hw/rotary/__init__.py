@@ -12,18 +12,18 @@ in-process register map). Add one with ``ROTARY.register(scheme, "module:factory
 
 from __future__ import annotations
 
-from ..registry import DeviceURL, Registry
-from .base import AS5600_COUNTS, MagnetStatus, RotaryError, RotaryReading, RotarySensor
-from .calibration import CalibrationError, GripperCalibration, circular_mean, wrapped_diff
-from .motion import EncoderMotion
-from .sampler import GripperSample, RotarySampler
+from egoguide.common.registry import DeviceURL, Registry
+from egoguide.hw.rotary.base import AS5600_COUNTS, MagnetStatus, RotaryError, RotaryReading, RotarySensor
+from egoguide.hw.rotary.calibration import CalibrationError, GripperCalibration, circular_mean, wrapped_diff
+from egoguide.hw.rotary.motion import EncoderMotion
+from egoguide.hw.rotary.sampler import GripperSample, RotarySampler
 
 ROTARY: Registry[RotarySensor] = Registry("rotary", {
     "as5600": "egoguide.hw.rotary.as5600:open_as5600",
     "emulated-i2c": "egoguide.hw.rotary.as5600:open_emulated_i2c",
     "serial": "egoguide.hw.rotary.serial_mcu:open_serial",
     "can": "egoguide.hw.rotary.can_encoder:open_can",
-    "sim": "egoguide.hw.sim.devices:open_sim_rotary",
+    "sim": "egoguide.sim.devices:open_sim_rotary",
 }, needs={"as5600": "smbus2", "serial": "pyserial", "can": "python-can"})
 
 

@@ -17,8 +17,8 @@ import time
 from collections.abc import Callable
 from typing import Protocol
 
-from ..registry import BackendUnavailable, DeviceURL
-from .base import AS5600_COUNTS, MagnetStatus, RotaryError, RotaryReading, RotarySensor
+from egoguide.common.registry import BackendUnavailable, DeviceURL
+from egoguide.hw.rotary.base import AS5600_COUNTS, MagnetStatus, RotaryError, RotaryReading, RotarySensor
 
 DEFAULT_ADDRESS = 0x36
 REG_STATUS = 0x0B
@@ -129,8 +129,8 @@ def open_emulated_i2c(u: DeviceURL) -> AS5600:
     """``emulated-i2c://NAME/ADDRESS?closed=&span=&period=&noise=&hold=&magnet=`` — the AS5600 driver on
     the in-process bus NAME. On a bus with no device yet, an emulated AS5600 with that motion is attached
     at ADDRESS (tests attach their own first and drive it); on a populated bus a wrong address NAKs."""
-    from .i2c_emulator import EmulatedAS5600, emulated_i2c_bus
-    from .motion import EncoderMotion
+    from egoguide.hw.rotary.i2c_emulator import EmulatedAS5600, emulated_i2c_bus
+    from egoguide.hw.rotary.motion import EncoderMotion
 
     name = u.host or "default"
     addr = _address(u)

@@ -12,7 +12,7 @@ import abc
 import enum
 from dataclasses import dataclass
 
-from ..registry import DeviceError
+from egoguide.common.registry import DeviceError
 
 AS5600_COUNTS = 4096  # 12-bit absolute encoder
 

@@ -7,9 +7,9 @@ import threading
 import time
 from typing import Any
 
-from .base import MagnetStatus
-from .can_encoder import CanLayout
-from .motion import EncoderMotion
+from egoguide.hw.rotary.base import MagnetStatus
+from egoguide.hw.rotary.can_encoder import CanLayout
+from egoguide.hw.rotary.motion import EncoderMotion
 
 
 class CanEncoderEmulator:

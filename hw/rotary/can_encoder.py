@@ -22,8 +22,8 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from ..registry import BackendUnavailable, DeviceURL
-from .base import MagnetStatus, RotaryError, RotaryReading, RotarySensor
+from egoguide.common.registry import BackendUnavailable, DeviceURL
+from egoguide.hw.rotary.base import MagnetStatus, RotaryError, RotaryReading, RotarySensor
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ import errno
 import threading
 import time
 
-from .motion import EncoderMotion
+from egoguide.hw.rotary.motion import EncoderMotion
 
 _BUSES: dict[str, EmulatedI2CBus] = {}
 _LOCK = threading.Lock()

@@ -8,8 +8,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from ..registry import DeviceURL
-from .base import AS5600_COUNTS, MagnetStatus
+from egoguide.common.registry import DeviceURL
+from egoguide.hw.rotary.base import AS5600_COUNTS, MagnetStatus
 
 
 @dataclass

@@ -14,13 +14,12 @@ import threading
 import time
 from dataclasses import dataclass
 
+from egoguide.common.registry import DeviceError
+from egoguide.common.ringbuffer import TimeRing, interpolate_scalar, rate_from_times
+from egoguide.common.service import ErrorCounter
+from egoguide.hw.rotary.base import RotaryError, RotaryReading, RotarySensor
+from egoguide.hw.rotary.calibration import GripperCalibration
 from egoguide.protocol import DeviceInfo
-
-from ..registry import DeviceError
-from ..ringbuffer import TimeRing, interpolate_scalar, rate_from_times
-from ..service import ErrorCounter
-from .base import RotaryError, RotaryReading, RotarySensor
-from .calibration import GripperCalibration
 
 log = logging.getLogger(__name__)
 

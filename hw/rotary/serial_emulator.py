@@ -16,8 +16,8 @@ import time
 import tty
 from dataclasses import dataclass
 
-from .motion import EncoderMotion
-from .serial_mcu import format_frame
+from egoguide.hw.rotary.motion import EncoderMotion
+from egoguide.hw.rotary.serial_mcu import format_frame
 
 
 @dataclass

@@ -28,8 +28,8 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-from ..registry import BackendUnavailable, DeviceURL
-from .base import AS5600_COUNTS, MagnetStatus, RotaryError, RotaryReading, RotarySensor
+from egoguide.common.registry import BackendUnavailable, DeviceURL
+from egoguide.hw.rotary.base import AS5600_COUNTS, MagnetStatus, RotaryError, RotaryReading, RotarySensor
 
 MAX_LINE = 48
 SEQ_MODULUS = 65536

@@ -14,9 +14,9 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from ..limits import DEFAULT_LIMITS, Limits
-from .base import Received, Transport, TransportStats
-from .common import TransportError
+from egoguide.protocol.limits import DEFAULT_LIMITS, Limits
+from egoguide.protocol.transport.base import Received, Transport, TransportStats
+from egoguide.protocol.transport.common import TransportError
 
 # scheme -> (module relative to this package, factory function in it taking (url, **options))
 BACKENDS: dict[str, tuple[str, str]] = {

@@ -14,7 +14,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..codec import Envelope
+from egoguide.protocol.codec import Envelope
 
 log = logging.getLogger(__name__)
 

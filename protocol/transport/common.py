@@ -5,8 +5,8 @@ from __future__ import annotations
 import logging
 import time
 
-from ..errors import ProtocolError
-from .base import TransportStats
+from egoguide.protocol.errors import ProtocolError
+from egoguide.protocol.transport.base import TransportStats
 
 
 class TransportError(RuntimeError):

@@ -30,8 +30,8 @@ from collections import OrderedDict
 from collections.abc import Hashable
 from dataclasses import dataclass, field
 
-from ..errors import FragmentError, OversizeError
-from ..limits import DEFAULT_LIMITS, Limits
+from egoguide.protocol.errors import FragmentError, OversizeError
+from egoguide.protocol.limits import DEFAULT_LIMITS, Limits
 
 MAGIC = b"EGF1"
 HEADER = struct.Struct(">4sIIHHI")

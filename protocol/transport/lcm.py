@@ -27,13 +27,13 @@ from urllib.parse import parse_qsl, urlsplit
 
 import lcm as _lcm
 
-from ..auth import ReplayWindow
-from ..channels import DEFAULT_LCM_URL, channel_for
-from ..codec import Encoder, decode_envelope
-from ..errors import OversizeError, ProtocolError
-from ..limits import DEFAULT_LIMITS, Limits
-from .base import Received, Transport, TransportStats
-from .common import RateLimitedLog, TransportError, record_error
+from egoguide.protocol.auth import ReplayWindow
+from egoguide.protocol.channels import DEFAULT_LCM_URL, channel_for
+from egoguide.protocol.codec import Encoder, decode_envelope
+from egoguide.protocol.errors import OversizeError, ProtocolError
+from egoguide.protocol.limits import DEFAULT_LIMITS, Limits
+from egoguide.protocol.transport.base import Received, Transport, TransportStats
+from egoguide.protocol.transport.common import RateLimitedLog, TransportError, record_error
 
 log = logging.getLogger(__name__)
 

@@ -26,13 +26,13 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from ..auth import ReplayWindow
-from ..codec import Encoder, decode_envelope
-from ..errors import ProtocolError
-from ..limits import DEFAULT_LIMITS, Limits
-from .base import Received, Transport, TransportStats
-from .common import RateLimitedLog, TransportError, record_error
-from .fragment import Fragmenter, Reassembler
+from egoguide.protocol.auth import ReplayWindow
+from egoguide.protocol.codec import Encoder, decode_envelope
+from egoguide.protocol.errors import ProtocolError
+from egoguide.protocol.limits import DEFAULT_LIMITS, Limits
+from egoguide.protocol.transport.base import Received, Transport, TransportStats
+from egoguide.protocol.transport.common import RateLimitedLog, TransportError, record_error
+from egoguide.protocol.transport.fragment import Fragmenter, Reassembler
 
 log = logging.getLogger(__name__)
 

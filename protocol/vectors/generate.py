@@ -12,7 +12,7 @@ the tiny baseline encoder below (no libjpeg, so the bytes do not depend on the m
 - ``bad_*`` vectors: ``{"error": CODE, "key_hex": ..., "note": ...}``: decoding must raise the
   ``ProtocolError`` whose ``code`` is CODE.
 
-The tests (tests/test_protocol_vectors.py) check both directions and that this script reproduces the
+The tests (tests/protocol/test_protocol_vectors.py) check both directions and that this script reproduces the
 committed files exactly. SPEC.md §11 describes the set.
 """
 

@@ -4,14 +4,14 @@ server-sent events. ``[dashboard] enabled = true`` in the workstation config sta
 Only the config is imported here; ``DashboardService`` (service.py) pulls in Starlette and uvicorn.
 """
 
-from .config import DashboardConfig
+from egoguide.workstation.dashboard.config import DashboardConfig
 
 __all__ = ["DashboardConfig", "DashboardService"]
 
 
 def __getattr__(name: str):
     if name == "DashboardService":
-        from .service import DashboardService
+        from egoguide.workstation.dashboard.service import DashboardService
 
         return DashboardService
     raise AttributeError(name)

@@ -22,7 +22,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from .auth import COOKIE, Access, is_loopback, load_or_make_token
+from egoguide.workstation.dashboard.auth import COOKIE, Access, is_loopback, load_or_make_token
 
 log = logging.getLogger(__name__)
 

@@ -28,9 +28,8 @@ from pathlib import Path
 from typing import Any
 
 from egoguide.protocol import EdgeFrame, Guidance, Missing, RecorderEvent
-
-from ..consumers import ConsumerContext, FrameConsumer
-from .config import DashboardConfig
+from egoguide.workstation.consumers import ConsumerContext, FrameConsumer
+from egoguide.workstation.dashboard.config import DashboardConfig
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +82,7 @@ class DashboardService(FrameConsumer):
     def start(self, ctx: ConsumerContext | None = None) -> None:
         if ctx is not None:
             self.ctx = ctx
-        from .server import DashboardServer
+        from egoguide.workstation.dashboard.server import DashboardServer
 
         try:
             self.server = DashboardServer(self).start()
@@ -252,7 +251,7 @@ class DashboardService(FrameConsumer):
         store = getattr(self.daemon, "store", None)
         if store is None:
             return {"by": [], "groups": [], "table": ""}, None
-        from ..dataset import stats as ds
+        from egoguide.workstation.dataset import stats as ds
 
         by = ("task", "guided")
         with self._stats_lock:

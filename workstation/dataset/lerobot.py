@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from ..store import Episode, EpisodeRow, Store
+from egoguide.workstation.store import Episode, EpisodeRow, Store
 
 log = logging.getLogger(__name__)
 

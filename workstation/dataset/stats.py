@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..store import EpisodeRow, Store
+from egoguide.workstation.store import EpisodeRow, Store
 
 GROUP_KEYS = ("task", "guided", "session", "scene", "rig", "partial", "operator")
 

@@ -1,8 +1,8 @@
 """Online data-coverage guidance (paper §3.2): encoders, view-specific feature memories, the wrist-pose
 memory, novelty percentiles, the live guidance service and the coverage analysis. See README.md here."""
 
-from .config import ConfigError, EncoderSpec, GuidanceConfig
-from .encoders import (
+from egoguide.workstation.guidance.config import ConfigError, EncoderSpec, GuidanceConfig
+from egoguide.workstation.guidance.encoders import (
     Encoder,
     EncoderError,
     available_encoders,
@@ -10,9 +10,9 @@ from .encoders import (
     create_encoders,
     register_encoder,
 )
-from .engine import EpisodeData, GuidanceEngine, GuidanceScores
-from .knn import KnnMemory, MemoryFormatError, MemoryScore, feature_memory
-from .pose import PoseMemory, estimate_scales, pose_distance
+from egoguide.workstation.guidance.engine import EpisodeData, GuidanceEngine, GuidanceScores
+from egoguide.workstation.guidance.knn import KnnMemory, MemoryFormatError, MemoryScore, feature_memory
+from egoguide.workstation.guidance.pose import PoseMemory, estimate_scales, pose_distance
 
 __all__ = [
     "ConfigError", "EncoderSpec", "GuidanceConfig", "Encoder", "EncoderError", "available_encoders",

@@ -24,8 +24,8 @@ import hashlib
 
 import numpy as np
 
-from .config import EncoderSpec
-from .encoders import Encoder, register_encoder
+from egoguide.workstation.guidance.config import EncoderSpec
+from egoguide.workstation.guidance.encoders import Encoder, register_encoder
 
 W, H = 128, 96
 GRID = 4  # finest pyramid level: GRID × GRID cells

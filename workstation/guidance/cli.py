@@ -28,7 +28,7 @@ def _encoder_args(q: argparse.ArgumentParser) -> None:
 
 def guidance_config(args: argparse.Namespace) -> Any:
     """The GuidanceConfig from --config (the guidance consumer's options) and --encoder overrides."""
-    from .config import EncoderSpec, GuidanceConfig
+    from egoguide.workstation.guidance.config import EncoderSpec, GuidanceConfig
 
     opts: dict[str, Any] = {}
     if getattr(args, "config", None):
@@ -116,9 +116,14 @@ def add_coverage_parser(dataset_subparsers: argparse._SubParsersAction) -> argpa
 
 
 def cmd_coverage(args: argparse.Namespace) -> int:
-    from .coverage import coverage_rows, dataset_features, format_table, plot_projection
-    from .encoders import EncoderError
-    from .engine import GuidanceEngine
+    from egoguide.workstation.guidance.coverage import (
+        coverage_rows,
+        dataset_features,
+        format_table,
+        plot_projection,
+    )
+    from egoguide.workstation.guidance.encoders import EncoderError
+    from egoguide.workstation.guidance.engine import GuidanceEngine
 
     try:
         engine = GuidanceEngine(guidance_config(args))
@@ -180,7 +185,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_encoders(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from .encoders import EncoderError, create_encoders
+    from egoguide.workstation.guidance.encoders import EncoderError, create_encoders
 
     try:
         encs = create_encoders(guidance_config(args).encoders)
@@ -224,8 +229,8 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_rebuild(args: argparse.Namespace) -> int:
-    from .encoders import EncoderError
-    from .engine import GuidanceEngine
+    from egoguide.workstation.guidance.encoders import EncoderError
+    from egoguide.workstation.guidance.engine import GuidanceEngine
 
     cfg = guidance_config(args)
     cfg.memory_dir = args.memory_dir

@@ -19,9 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from egoguide.hw.geometry import quat_angle
-
-from .engine import GuidanceEngine, _episode_image, _ImageSource, downsample_indices
+from egoguide.common.geometry import quat_angle
+from egoguide.workstation.guidance.engine import (
+    GuidanceEngine,
+    _episode_image,
+    _ImageSource,
+    downsample_indices,
+)
 
 
 def covariance_trace(x: np.ndarray) -> float:

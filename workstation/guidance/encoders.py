@@ -19,7 +19,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from .config import EncoderSpec
+from egoguide.workstation.guidance.config import EncoderSpec
 
 MAX_SIDE = 4096  # the protocol's image limit; nothing larger reaches an encoder
 

@@ -33,10 +33,16 @@ from typing import Any
 
 import numpy as np
 
-from .config import GuidanceConfig
-from .encoders import Encoder, create_encoders
-from .knn import KnnMemory, MemoryFormatError, MemoryScore, _atomic_json, feature_memory
-from .pose import PoseMemory
+from egoguide.workstation.guidance.config import GuidanceConfig
+from egoguide.workstation.guidance.encoders import Encoder, create_encoders
+from egoguide.workstation.guidance.knn import (
+    KnnMemory,
+    MemoryFormatError,
+    MemoryScore,
+    _atomic_json,
+    feature_memory,
+)
+from egoguide.workstation.guidance.pose import PoseMemory
 
 log = logging.getLogger(__name__)
 
@@ -235,7 +241,7 @@ class TaskMemories:
                              storage_dtype=c.storage_dtype, device=c.memory_device,
                              params={"encoder": enc.fingerprint, "encoder_name": enc.name})
         if c.approx:
-            from .ann import ApproxIndex
+            from egoguide.workstation.guidance.ann import ApproxIndex
 
             mem.approx = ApproxIndex(c.approx, enc.dim, c.approx_min_items)
         return mem

@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from .config import EncoderSpec
-from .encoders import Encoder, EncoderError, register_encoder
-from .preprocess import CLIP_DEFAULT, DINOV2_DEFAULT, Preprocess
+from egoguide.workstation.guidance.config import EncoderSpec
+from egoguide.workstation.guidance.encoders import Encoder, EncoderError, register_encoder
+from egoguide.workstation.guidance.preprocess import CLIP_DEFAULT, DINOV2_DEFAULT, Preprocess
 
 log = logging.getLogger(__name__)
 

@@ -22,9 +22,15 @@ from typing import Any
 
 import numpy as np
 
-from egoguide.hw.geometry import quat_angle, quat_normalize
-
-from .knn import AddStats, KnnMemory, MemoryFormatError, MemoryScore, RowStore, _atomic_json
+from egoguide.common.geometry import quat_angle, quat_normalize
+from egoguide.workstation.guidance.knn import (
+    AddStats,
+    KnnMemory,
+    MemoryFormatError,
+    MemoryScore,
+    RowStore,
+    _atomic_json,
+)
 
 MIN_TRANSLATION_SCALE_M = 0.01
 MIN_ROTATION_SCALE_RAD = math.radians(2.0)

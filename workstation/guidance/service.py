@@ -32,10 +32,9 @@ from typing import Any
 import numpy as np
 
 from egoguide.protocol import EdgeFrame, Guidance
-
-from ..consumers import ConsumerContext, FrameConsumer
-from .config import GuidanceConfig
-from .engine import EpisodeData, GuidanceEngine, GuidanceScores
+from egoguide.workstation.consumers import ConsumerContext, FrameConsumer
+from egoguide.workstation.guidance.config import GuidanceConfig
+from egoguide.workstation.guidance.engine import EpisodeData, GuidanceEngine, GuidanceScores
 
 log = logging.getLogger(__name__)
 

@@ -4,14 +4,14 @@ An action chunk at frame t holds, for each step k, the wrist pose at frame t + o
 *current* wrist frame, ``T_rel = (T^W_t)^{-1} T^W_{t+offset+k}``, as translation (3) + 6-D rotation (6),
 and the absolute gripper width (1): 10 numbers per step (UMI's relative convention; openpi keeps the
 gripper absolute too). Going back to absolute targets is ``T^W_t · T_rel``. All pose maths is
-``egoguide.hw.geometry``; this module only arranges it.
+``egoguide.common.geometry``; this module only arranges it.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from egoguide.hw.geometry import make_pose, matrix_from_rot6d, relative, rot6d_from_matrix
+from egoguide.common.geometry import make_pose, matrix_from_rot6d, relative, rot6d_from_matrix
 
 POSE9 = 9  # translation + 6-D rotation
 

@@ -23,9 +23,9 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from .config import PolicyConfig
-from .models.policy import GERP, BasePolicy, FlowPolicy
-from .normalize import NormStats
+from egoguide.workstation.policy.config import PolicyConfig
+from egoguide.workstation.policy.models.policy import GERP, BasePolicy, FlowPolicy
+from egoguide.workstation.policy.normalize import NormStats
 
 FORMAT = "egoguide-policy"
 FORMAT_VERSION = 1

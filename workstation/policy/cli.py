@@ -88,7 +88,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def build_config(args: argparse.Namespace):
-    from .config import PolicyConfig
+    from egoguide.workstation.policy.config import PolicyConfig
 
     cfg = PolicyConfig(kind=args.kind)
     if args.config:
@@ -132,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    from .train import Trainer
+    from egoguide.workstation.policy.train import Trainer
 
     try:
         cfg = build_config(args)

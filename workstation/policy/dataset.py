@@ -23,11 +23,11 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
-from . import actions as act
-from .config import DataConfig
-from .images import ImageAug, prepare_image
-from .normalize import FeatureStats, NormStats
-from .sources import EpisodeInfo, EpisodeSource
+from egoguide.workstation.policy import actions as act
+from egoguide.workstation.policy.config import DataConfig
+from egoguide.workstation.policy.images import ImageAug, prepare_image
+from egoguide.workstation.policy.normalize import FeatureStats, NormStats
+from egoguide.workstation.policy.sources import EpisodeInfo, EpisodeSource
 
 log = logging.getLogger(__name__)
 

@@ -29,12 +29,11 @@ import numpy as np
 import torch
 
 from egoguide.protocol.types import Pose
-
-from . import actions as act
-from .checkpoint import load_model
-from .config import ACTION_DIM, PolicyConfig
-from .images import ImageAug, decode_jpeg, prepare_image
-from .models.policy import GERP, FlowPolicy, euler_sample
+from egoguide.workstation.policy import actions as act
+from egoguide.workstation.policy.checkpoint import load_model
+from egoguide.workstation.policy.config import ACTION_DIM, PolicyConfig
+from egoguide.workstation.policy.images import ImageAug, decode_jpeg, prepare_image
+from egoguide.workstation.policy.models.policy import GERP, FlowPolicy, euler_sample
 
 
 @dataclass

@@ -31,9 +31,9 @@ import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DistributedSampler
 
-from . import checkpoint as ck
-from .config import PolicyConfig
-from .dataset import (
+from egoguide.workstation.policy import checkpoint as ck
+from egoguide.workstation.policy.config import PolicyConfig
+from egoguide.workstation.policy.dataset import (
     PolicyDataset,
     SeededSampler,
     compute_stats,
@@ -42,9 +42,16 @@ from .dataset import (
     needed_for,
     split_episodes,
 )
-from .models.policy import GERP, VIEW_SETS, BasePolicy, FlowPolicy, euler_sample, masked_mse
-from .normalize import NormStats
-from .sources import EpisodeSource, open_source
+from egoguide.workstation.policy.models.policy import (
+    GERP,
+    VIEW_SETS,
+    BasePolicy,
+    FlowPolicy,
+    euler_sample,
+    masked_mse,
+)
+from egoguide.workstation.policy.normalize import NormStats
+from egoguide.workstation.policy.sources import EpisodeSource, open_source
 
 log = logging.getLogger(__name__)
 
@@ -418,7 +425,7 @@ class Trainer:
     def plot(self) -> Path | None:
         if not self.dist.main or not self.history:
             return None
-        from .plots import loss_curves
+        from egoguide.workstation.policy.plots import loss_curves
 
         return loss_curves(self.history, self.out / "loss_curve.png", self.kind)
 

@@ -38,11 +38,11 @@ machine, the filters and events, and needs no sockets)::
 Files: see ``store.py``; the episode file format is in ``records.py``.
 """
 
-from .catalog import SCHEMA_VERSION, Catalog, CatalogError, EpisodeRow
-from .episode import NO_TIME, Episode, decode_jpeg, downsample_indices
-from .records import RecordError
-from .store import RecoveryReport, Store, StoreConfig, StoreStatus, safe_name
-from .writer import EpisodeWriter, StoreFullError
+from egoguide.workstation.store.catalog import SCHEMA_VERSION, Catalog, CatalogError, EpisodeRow
+from egoguide.workstation.store.episode import NO_TIME, Episode, decode_jpeg, downsample_indices
+from egoguide.workstation.store.records import RecordError
+from egoguide.workstation.store.store import RecoveryReport, Store, StoreConfig, StoreStatus, safe_name
+from egoguide.workstation.store.writer import EpisodeWriter, StoreFullError
 
 __all__ = [
     "SCHEMA_VERSION", "Catalog", "CatalogError", "EpisodeRow", "NO_TIME", "Episode", "decode_jpeg",

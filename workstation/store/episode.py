@@ -18,8 +18,7 @@ from typing import Any
 import numpy as np
 
 from egoguide.protocol import Missing
-
-from . import records as R
+from egoguide.workstation.store import records as R
 
 NO_TIME = R.NONE_I64  # value of an absent optional integer time (head_image_t_ns, pose_t_ns, ...)
 

@@ -20,10 +20,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from . import records as R
-from .catalog import Catalog, EpisodeRow
-from .episode import Episode
-from .writer import FULL_ERRNOS, EpisodeWriter, Finalized, StoreFullError, fsync_dir, recover_log
+from egoguide.workstation.store import records as R
+from egoguide.workstation.store.catalog import Catalog, EpisodeRow
+from egoguide.workstation.store.episode import Episode
+from egoguide.workstation.store.writer import (
+    FULL_ERRNOS,
+    EpisodeWriter,
+    Finalized,
+    StoreFullError,
+    fsync_dir,
+    recover_log,
+)
 
 log = logging.getLogger(__name__)
 

@@ -26,8 +26,7 @@ from typing import Any
 import numpy as np
 
 from egoguide.protocol import EdgeFrame, Missing
-
-from . import records as R
+from egoguide.workstation.store import records as R
 
 log = logging.getLogger(__name__)
 

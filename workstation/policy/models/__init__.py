@@ -1,5 +1,12 @@
 """Policy networks: encoders, the flow-matching expert, FlowPolicy (base / direct / branch) and GERP."""
 
-from .policy import GERP, BasePolicy, FlowPolicy, Gate, euler_sample, masked_mse
+from egoguide.workstation.policy.models.policy import (
+    GERP,
+    BasePolicy,
+    FlowPolicy,
+    Gate,
+    euler_sample,
+    masked_mse,
+)
 
 __all__ = ["GERP", "BasePolicy", "FlowPolicy", "Gate", "euler_sample", "masked_mse"]

@@ -18,11 +18,11 @@ from typing import Protocol, runtime_checkable
 import torch
 from torch import nn
 
-from ..config import ACTION_DIM, DataConfig, ModelConfig
-from ..normalize import Normalizer, NormStats
-from . import flow
-from .encoders import TaskEncoder, make_image_encoder
-from .expert import FlowExpert, sincos_time
+from egoguide.workstation.policy.config import ACTION_DIM, DataConfig, ModelConfig
+from egoguide.workstation.policy.models import flow
+from egoguide.workstation.policy.models.encoders import TaskEncoder, make_image_encoder
+from egoguide.workstation.policy.models.expert import FlowExpert, sincos_time
+from egoguide.workstation.policy.normalize import Normalizer, NormStats
 
 VIEW_SETS = {"base": ("wrist",), "direct": ("wrist", "head"), "residual": ("head",)}
 STATE_SETS = {"base": ("state_wrist",), "direct": ("state_wrist", "state_head"), "residual": ("state_head",)}

@@ -4,7 +4,7 @@
 
 - ``synthetic:NAME?episodes=N&length=L&size=S&seed=X``: procedurally rendered episodes built for tests
   and benchmarks (see ``synthetic.py``); nothing on disk;
-- ``sim:TASK?episodes=N&size=S``: demonstrations collected in the simulated world (``egoguide.hw.sim``),
+- ``sim:TASK?episodes=N&size=S``: demonstrations collected in the simulated world (``egoguide.sim``),
   in memory (see ``sim.py``);
 - a folder that holds a LeRobotDataset v3.0 (``meta/info.json``): our export, read with pyarrow + PyAV;
 - a folder that holds the native episode store (``egoguide.workstation.store``).
@@ -64,26 +64,32 @@ class EpisodeSource(Protocol):
         ...
 
 
+# Sources that are not folders, by prefix -> "module:class" with a ``from_spec(spec)``. The policy code
+# knows the name only: ``sim:`` is the simulated world's collection (egoguide.sim), imported on use.
+SPEC_SOURCES: dict[str, str] = {
+    "synthetic": "egoguide.workstation.policy.sources.synthetic:SyntheticSource",
+    "sim": "egoguide.sim.source:SimSource",
+}
+
+
 def open_source(spec: str | Path) -> EpisodeSource:
     s = str(spec)
-    if s.startswith("synthetic:"):
-        from .synthetic import SyntheticSource
+    prefix = s.split(":", 1)[0] if ":" in s else ""
+    if prefix in SPEC_SOURCES:
+        import importlib
 
-        return SyntheticSource.from_spec(s)
-    if s.startswith("sim:"):
-        from .sim import SimSource
-
-        return SimSource.from_spec(s)
+        module, _, cls = SPEC_SOURCES[prefix].partition(":")
+        return getattr(importlib.import_module(module), cls).from_spec(s)  # type: ignore[no-any-return]
     path, _, query = s.partition("?")
     root = Path(path).expanduser()
     if not root.exists():
         raise FileNotFoundError(f"no dataset at {root} (a store folder, a LeRobot v3.0 export, "
                                 f"or synthetic:NAME?...)")
     if (root / "meta" / "info.json").is_file():
-        from .lerobot import LeRobotSource
+        from egoguide.workstation.policy.sources.lerobot import LeRobotSource
 
         return LeRobotSource(root, query)
-    from .store import StoreSource, looks_like_store
+    from egoguide.workstation.policy.sources.store import StoreSource, looks_like_store
 
     if looks_like_store(root):
         from urllib.parse import parse_qsl

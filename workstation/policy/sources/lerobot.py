@@ -18,7 +18,7 @@ from urllib.parse import parse_qsl
 
 import numpy as np
 
-from . import EpisodeArrays, EpisodeInfo
+from egoguide.workstation.policy.sources import EpisodeArrays, EpisodeInfo
 
 POSE = ("x", "y", "z", "qx", "qy", "qz", "qw")
 VIEW_KEYS = {"wrist": "observation.images.wrist", "head": "observation.images.head"}

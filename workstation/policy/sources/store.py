@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from . import EpisodeArrays, EpisodeInfo
+from egoguide.workstation.policy.sources import EpisodeArrays, EpisodeInfo
 
 STATUSES = ("accepted", "pending", "rejected", "usable", "all")
 

@@ -27,9 +27,8 @@ from urllib.parse import parse_qsl
 import cv2
 import numpy as np
 
-from egoguide.hw.geometry import matrix_to_quat
-
-from . import EpisodeArrays, EpisodeInfo
+from egoguide.common.geometry import matrix_to_quat
+from egoguide.workstation.policy.sources import EpisodeArrays, EpisodeInfo
 
 MODES = ("gate", "wrist", "ego", "both")
 FPS = 20.0
