@@ -25,7 +25,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check protocol common hw calibration sim edge workstation cli tests benchmarks
 
 typecheck: $(STAMP)
-	$(VENV)/bin/mypy protocol
+	VENV=$(VENV) scripts/typecheck protocol common hw calibration sim edge workstation cli
 
 pytest: $(STAMP)
 	@# pytest's exit code 5 means no test was collected: a broken suite, never a pass.
@@ -47,3 +47,15 @@ fuzz: $(STAMP)
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
+
+# The diagnosis ladder's memorise rung (workstation/policy/README.md): pretrain the frozen encoder once
+# (kept in $(LADDER)/encoder), collect 2 demonstrations on the first 2 trial layouts, train Wrist-Only on
+# their cached features, evaluate on those layouts. LADDER=DIR to keep the outputs elsewhere.
+LADDER ?= /tmp/egoguide-ladder
+.PHONY: ladder-memorise
+ladder-memorise: $(STAMP)
+	test -f $(LADDER)/encoder/config.json || $(VENV)/bin/egoguide sim pretrain-encoder --out $(LADDER)/encoder --images 6000 --steps 700 --threads 1
+	rm -rf $(LADDER)/mem $(LADDER)/mem-base
+	$(VENV)/bin/egoguide sim collect --task pick_cube --mode unguided --layouts trials --episodes 2 --seed 0 --out $(LADDER)/mem
+	$(VENV)/bin/egoguide train base --data $(LADDER)/mem --config workstation/policy/ladder/memorise.toml --encoder-path $(LADDER)/encoder --steps 5000 --ema-decay 0.99 --out $(LADDER)/mem-base --threads 1 --no-progress
+	$(VENV)/bin/egoguide eval --ckpt $(LADDER)/mem-base --task pick_cube --trials 2 --seed 0 --threads 1

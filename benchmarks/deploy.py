@@ -45,6 +45,7 @@ from typing import Any
 import lcm
 import numpy as np
 
+from egoguide.hw.testing import free_udp_port, wait_until
 from egoguide.protocol import channels
 from egoguide.protocol.messages import RobotCommand, RobotTarget
 from egoguide.protocol.transport.lcm import LcmTransport
@@ -121,10 +122,7 @@ def fig_watchdog(url: str, trials: int) -> dict[str, Any]:
             for k in range(5):
                 last = h.send_chunk(start, step, k)
                 time.sleep(PERIOD_S)
-            end = time.monotonic() + 2.0
-            while b.mode != "stopped" and time.monotonic() < end:
-                time.sleep(0.001)
-            if b.mode != "stopped":
+            if not wait_until(lambda b=b: b.mode == "stopped", 2.0, step=0.001):
                 raise RuntimeError(f"trial {trial}: the watchdog did not stop the arm: {b.status_line()}")
             hold_ms.append((b.held_at_ns - last) / MS)
             stop_ms.append((b.stopped_at_ns - last) / MS)
@@ -219,17 +217,12 @@ class RunnerHarness:
     a physical arm and camera."""
 
     def __init__(self, url: str, ckpt: str = "oracle", size: int = 64) -> None:
-        import socket
-
         from egoguide.sim.robot import ego_calibration
         from egoguide.workstation.control.clock import RealClock
         from egoguide.workstation.control.runner import PolicyRunner, RunnerConfig
         from egoguide.workstation.control.sources import StreamFeed
 
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-        s.close()
+        port = free_udp_port()
         shared = lcm.LCM(url) if url.startswith("memq") else None
         self.bt = LcmTransport(url, lc=shared, key=KEY, sender="robot-bridge", clock="bridge",
                                subscribe=re.escape(channels.ROBOT_COMMAND))
@@ -258,9 +251,7 @@ class RunnerHarness:
             policy = load_policy(ckpt)
         self.runner = PolicyRunner(policy, self.rt, RealClock(), self.wrist, self.ego,
                                    np.asarray(ego_calibration().T_ref_cam), RunnerConfig(task="pick_cube"))
-        end = time.monotonic() + 5
-        while (self.wrist.latest() is None or self.ego.latest() is None) and time.monotonic() < end:
-            time.sleep(0.02)
+        wait_until(lambda: self.wrist.latest() is not None and self.ego.latest() is not None, 5)
 
     def __enter__(self) -> RunnerHarness:
         return self

@@ -368,7 +368,7 @@ def bench_round_trip(seconds: float = 6.0, rate_hz: float = 10.0) -> dict:
     import tempfile
     import threading
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "workstation" / "guidance"))
     from guidance_scenes import episode_frames, habitual_layout
 
     from egoguide.protocol import Guidance

@@ -35,8 +35,9 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from headset_web_support import BROWSER_ARGS, CHROMIUM, WebRig, wait_until  # noqa: E402
+from headset_web_support import BROWSER_ARGS, CHROMIUM, WebRig  # noqa: E402
 
+from egoguide.hw.testing import wait_until  # noqa: E402
 from egoguide.protocol import generate_key  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "headset_web.json"

@@ -31,8 +31,6 @@ import platform
 import random
 import shutil
 import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -43,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from egoguide.hw.testing import FRAME_NS, Scene, SceneConfig
+from egoguide.hw.testing import EGOGUIDE, FRAME_NS, Scene, SceneConfig, ServiceProcess, free_udp_port
 from egoguide.protocol import decode_envelope, encode
 from egoguide.protocol.transport import open_transport
 from egoguide.workstation.filters import FilterConfig, evaluate
@@ -205,25 +203,6 @@ def fig_recovery(base: Path, quick: bool) -> dict[str, Any]:
 
 # ---- kill -9 ----------------------------------------------------------------------------------------
 
-def _free_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
-
-
-def _wait_ready(sock: socket.socket, timeout: float = 20.0) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        try:
-            if b"READY=1" in sock.recv(4096):
-                return
-        except TimeoutError:
-            pass
-    raise RuntimeError("daemon did not become ready")
-
-
 def fig_kill(base: Path, quick: bool) -> dict[str, Any]:
     trials = 5 if quick else 20
     rnd = random.Random(2024)
@@ -232,20 +211,14 @@ def fig_kill(base: Path, quick: bool) -> dict[str, Any]:
     lost_all, kept_all = [], []
     for t in range(trials):
         d = _tmp(base, f"kill{t}")
-        port = _free_port()
+        port = free_udp_port()
         cfg = d / "ws.toml"
         cfg.write_text(f'[workstation]\nstate_dir = "{d}"\n[ingest]\nurls = ["udp://?bind=127.0.0.1:{port}"]\n'
                        f'clock_sync = false\n[recorder]\nsession = "k{t}"\n[store]\nreserve_mb = 1.0\n'
                        f'min_free_mb = 1.0\n')
-        nsock_path = d / "notify.sock"
-        ns = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        ns.bind(str(nsock_path))
-        ns.settimeout(0.2)
-        env = dict(os.environ, NOTIFY_SOCKET=str(nsock_path))
-        p = subprocess.Popen([sys.executable, "-m", "egoguide.cli.main", "workstation", "run", "--config", str(cfg)],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        p = ServiceProcess(EGOGUIDE + ["workstation", "run", "--config", str(cfg)], d, "daemon")
         try:
-            _wait_ready(ns)
+            p.wait_ready(20)
             edge = open_transport(f"udp://127.0.0.1:{port}?bind=127.0.0.1:0", sender="edge-01", clock="edge")
             sent_at: list[float] = []
             stop = threading.Event()
@@ -263,15 +236,12 @@ def fig_kill(base: Path, quick: bool) -> dict[str, Any]:
             time.sleep(0.6 + rnd.random() * 2.0)
             os.kill(p.pid, signal.SIGKILL)
             killed = time.monotonic()
-            p.wait(timeout=10)
+            p.proc.wait(timeout=10)
             stop.set()
             th.join()
             edge.close()
         finally:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-            ns.close()
+            p.close()
         sent_before = sum(1 for x in sent_at if x < killed)
         store = Store(d / "store", STORE_CFG)
         [rep] = store.status.recovered or [None]

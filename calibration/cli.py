@@ -101,7 +101,7 @@ def add_fisheye(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--camera", metavar="URL", help="the live camera, e.g. v4l2:///dev/video0?width=640&height=480")
     src.add_argument("--import", dest="import_file", metavar="FILE",
                      help="UMI intrinsics JSON, or an OpenCV FileStorage / ROS camera_info YAML or XML")
-    p.add_argument("--output", "-o", help="calibration file to write (JSON)")
+    p.add_argument("--out", "-o", metavar="FILE", help="calibration file to write (JSON)")
     p.add_argument("--name", default="wrist", help="camera name stored in the file (default wrist)")
     p.add_argument("--board", default=DEFAULT_BOARD, help=BOARD_HELP)
     p.add_argument("--print-board", metavar="PNG", help="write the board as a printable image and exit")
@@ -142,8 +142,8 @@ def cmd_fisheye(args: argparse.Namespace, out: Out = print) -> int:
     if len(chosen) != 1:
         out("error: give exactly one of --images, --camera, --import")
         return 2
-    if not args.output:
-        out("error: --output FILE is required")
+    if not args.out:
+        out("error: --out FILE is required")
         return 2
     try:
         if args.import_file:
@@ -157,8 +157,8 @@ def cmd_fisheye(args: argparse.Namespace, out: Out = print) -> int:
             views, size = (_fisheye_images(args, board, out) if args.images else _fisheye_live(args, board, out))
             res = _fisheye_solve(args, views, size, out)
             cal = res.calibration(args.name, {"board": str(board), "source": args.images or args.camera})
-        save_calibration(args.output, cal)
-        out(f"written to {args.output}")
+        save_calibration(args.out, cal)
+        out(f"written to {args.out}")
         _exports(args, cal, out)
     except (CalibrationError, FisheyeCalibrationError) as e:
         out(f"error: {e}")
@@ -327,7 +327,7 @@ def add_handeye(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--camera-to-tool", type=_offset, metavar="X,Y,Z[,RX,RY,RZ]",
                    help="tool point in the camera frame: metres, and a rotation vector in radians (default: "
                         "the inverse of T_ref_cam in the intrinsics file when its ref is 'tool')")
-    p.add_argument("--output", "-o", required=True, help="transform file to write (T_controller_tool)")
+    p.add_argument("--out", "-o", required=True, metavar="FILE", help="transform file to write (T_controller_tool)")
     p.add_argument("--max-views", type=int, default=60, help="use at most this many views (spread evenly)")
     p.add_argument("--still-deg-s", type=float, default=15.0, help="use frames turning slower than this")
     p.add_argument("--still-m-s", type=float, default=0.05, help="... and moving slower than this")
@@ -449,8 +449,8 @@ def cmd_handeye(args: argparse.Namespace, out: Out = print) -> int:
     else:
         tf = TransformFile("controller", "wrist_camera", res.X, meta=meta)
         out("no camera -> tool offset known (--camera-to-tool): writing T_controller_wrist_camera")
-    save_transform(args.output, tf)
-    out(f"written to {args.output}")
+    save_transform(args.out, tf)
+    out(f"written to {args.out}")
     if args.save:
         save_frames([f for f, _, _ in got], args.save)
     return 0
@@ -471,11 +471,13 @@ def add_ego_camera(sub: argparse._SubParsersAction) -> None:
     _add_source(p, "poses.csv: the robot's tool pose in the base frame per image")
     live = p.add_argument_group("live capture (instead of a recording)")
     live.add_argument("--robot", help="robot backend (sim, flexiv, ur): read its tool pose at each capture")
-    live.add_argument("--robot-config", help="TOML file with the robot's settings (the [robot] table)")
+    live.add_argument("--config", "-c", dest="robot_config", metavar="FILE",
+                      help="TOML file with the robot's settings: a [robot.NAME] table, as in robot-bridge.toml")
     live.add_argument("--camera", help="camera URL of the egocentric camera")
     live.add_argument("--poses", type=int, default=15, help="live: poses to capture (default 15)")
     p.add_argument("--board", default=DEFAULT_BOARD, help=BOARD_HELP)
-    p.add_argument("--output", "-o", required=True, help="calibration file to write (intrinsics + T_base_camera)")
+    p.add_argument("--out", "-o", required=True, metavar="FILE",
+                   help="calibration file to write (intrinsics + T_base_camera)")
     p.add_argument("--max-views", type=int, default=60)
     p.add_argument("--max-view-rms", type=float, default=1.5)
     p.set_defaults(func=cmd_ego_camera, still_deg_s=1e9, still_m_s=1e9)
@@ -485,12 +487,11 @@ def _ego_live(args: argparse.Namespace, out: Out, ask: Callable[[str], str] = in
               camera: Any = None) -> list[Any]:
     """Interactive capture: the person moves the robot, we read its tool pose and take an image.
     ``robot``/``camera``: objects to use instead of those named by --robot/--camera (not connected yet)."""
-    import tomllib
-
     import cv2
 
     from egoguide.calibration.pose import pose_diff
     from egoguide.calibration.sources import CalibFrame
+    from egoguide.common.config import read_toml
     from egoguide.hw.camera import CameraStream, open_camera
     from egoguide.hw.robot import make_robot
 
@@ -499,8 +500,7 @@ def _ego_live(args: argparse.Namespace, out: Out, ask: Callable[[str], str] = in
     if robot is None:
         cfg = {}
         if args.robot_config:
-            with open(args.robot_config, "rb") as fh:
-                d = tomllib.load(fh)
+            d = read_toml(args.robot_config)
             cfg = d.get("robot", {}).get(args.robot, d.get("robot", d))
         robot = make_robot(args.robot, cfg)
     stream = CameraStream(camera if camera is not None else open_camera(args.camera)).start()
@@ -569,8 +569,8 @@ def cmd_ego_camera(args: argparse.Namespace, out: Out = print, ask: Callable[[st
         "rms_mm": round(res.rms_t_mm, 4), "rms_deg": round(res.rms_r_deg, 5),
         "rms_px": round(res.rms_px, 4) if res.rms_px is not None else None,
         "T_tool_board": res.X.tolist(), "board": str(board)}}
-    save_calibration(args.output, cal)
-    out(f"written to {args.output}")
+    save_calibration(args.out, cal)
+    out(f"written to {args.out}")
     if args.save:
         save_frames([f for f, _, _ in got], args.save)
     return 0
@@ -615,9 +615,9 @@ def add_latency(sub: argparse._SubParsersAction) -> None:
                                                         "on the frames' clock, instead of the frames' own poses")
     p.add_argument("--max-lag-ms", type=float, default=500.0, help="search the delay within ±this (default 500)")
     p.add_argument("--applied-ms", type=float,
-                   help="the delay the edge applied while recording (default: the value in --output if it exists, "
+                   help="the delay the edge applied while recording (default: the value in --out if it exists, "
                         "for EdgeFrame recordings; 0 for folders)")
-    p.add_argument("--output", "-o", help="latency file to write (JSON)")
+    p.add_argument("--out", "-o", metavar="FILE", help="latency file to write (JSON)")
     p.set_defaults(func=cmd_latency)
 
 
@@ -661,12 +661,12 @@ def cmd_latency(args: argparse.Namespace, out: Out = print) -> int:
         if not stats:
             out("error: nothing to measure: give --peer/--stamps and/or a recording (--frames/--log/--listen)")
             return 2
-        if args.output:
-            prev = _previous(args.output)
+        if args.out:
+            prev = _previous(args.out)
             cal = LatencyCalibration(prev.camera_delay_ms if prev else 0.0, clock=clock,
                                      meta=prev.meta if prev else {})
-            save_latency(args.output, cal)
-            out(f"clock statistics written to {args.output}" + (" (camera delay kept)" if prev else ""))
+            save_latency(args.out, cal)
+            out(f"clock statistics written to {args.out}" + (" (camera delay kept)" if prev else ""))
         return 0
     try:
         est, info = _camera_delay(args, out)
@@ -676,23 +676,23 @@ def cmd_latency(args: argparse.Namespace, out: Out = print) -> int:
     out(est.describe())
     applied = args.applied_ms
     if applied is None:
-        prev = _previous(args.output) if args.output and not args.frames else None
+        prev = _previous(args.out) if args.out and not args.frames else None
         applied = prev.camera_delay_ms if prev else 0.0
     total = applied + est.delay_ms
     out(f"camera delay: {total:.2f} ms (measured {est.delay_ms:+.2f} ms on top of {applied:.2f} ms applied while "
         "recording)")
     if not est.confident:
         out("warning: the correlation is weak or ambiguous; record again with faster, irregular swings")
-    if args.output:
+    if args.out:
         cal = LatencyCalibration(total, est.delay_ms, applied, est.peak_correlation, info["signal"], clock,
                                  meta={"tool": "egoguide calibrate latency", "samples": est.samples,
                                        "second_peak": round(est.second_peak, 4), **info})
         try:
-            save_latency(args.output, cal)
+            save_latency(args.out, cal)
         except CalibrationError as e:
             out(f"error: {e}")
             return 1
-        out(f"written to {args.output}; set [camera] latency_file = \"{args.output}\" in edge.toml")
+        out(f"written to {args.out}; set [camera] latency_file = \"{args.out}\" in edge.toml")
     return 0 if est.confident else 3
 
 

@@ -31,20 +31,20 @@ below 30°.
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from egoguide.calibration.pose import inv, make_T, mean_pose, one_blas_thread, perturb, rot_angle, so3_log
-
-TRANSFORM_FORMAT = "egoguide-transform"
-TRANSFORM_VERSION = 1
+from egoguide.calibration.pose import inv, make_T, mean_pose, one_blas_thread, perturb, so3_log
+from egoguide.common.transform_file import (  # noqa: F401  (re-exported: the suite's callers use them)
+    TRANSFORM_FORMAT,
+    TRANSFORM_VERSION,
+    TransformFile,
+    load_transform,
+    save_transform,
+)
 
 
 class ExtrinsicsError(RuntimeError):
@@ -241,7 +241,8 @@ def _with_images(kind: str, res: AXZBResult, cands: list[Any], A: np.ndarray, B:
     for m in res.methods:
         if m.ok and m.method in sols:
             m.rms_px = reprojection_rms(kind, camera, A, views, *sols[m.method])
-    start = min((m for m in res.methods if m.ok and m.rms_px is not None), key=lambda m: m.rms_px)
+    start = min((m for m in res.methods if m.ok and m.rms_px is not None), key=lambda m: m.rms_px or 0.0)
+    assert start.rms_px is not None  # picked among the scored ones
     with one_blas_thread():
         X, Z, px, _D = bundle_adjust(kind, camera, A, views, *sols[start.method], sigma_px=sigma_px,
                                      sigma_t_m=sigma_t_m, sigma_r_deg=sigma_r_deg)
@@ -261,6 +262,7 @@ def _split(Ts: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
 
 HAND_EYE_METHODS = ("tsai", "park", "horaud", "andreff", "daniilidis")
 ROBOT_WORLD_METHODS = ("shah", "li")
+_Candidate = tuple[str, np.ndarray | None, np.ndarray | None, str]  # (method, X, Z, error): X, Z None if it failed
 
 
 def _cv_hand_eye_method(name: str) -> int:
@@ -269,7 +271,7 @@ def _cv_hand_eye_method(name: str) -> int:
     return int(getattr(cv2, f"CALIB_HAND_EYE_{name.upper()}"))
 
 
-def _choose(A, B, candidates: list[tuple[str, np.ndarray | None, np.ndarray | None, str]], sigma_t_m: float,
+def _choose(A, B, candidates: list[_Candidate], sigma_t_m: float,
             sigma_r_deg: float, refine: bool) -> AXZBResult:
     scores: list[MethodScore] = []
     best: tuple[float, str, np.ndarray, np.ndarray] | None = None
@@ -321,7 +323,7 @@ def hand_eye(T_world_ctrl: list[np.ndarray] | np.ndarray, T_cam_board: list[np.n
     B = np.array([inv(T) for T in C])
     Rg, tg = _split(A)
     Rt, tt = _split(C)
-    cands = []
+    cands: list[_Candidate] = []
     for m in methods:
         try:
             R, t = cv2.calibrateHandEye(Rg, tg, Rt, tt, method=_cv_hand_eye_method(m))
@@ -350,7 +352,7 @@ def robot_world(T_base_tool: list[np.ndarray] | np.ndarray, T_cam_board: list[np
     A = np.asarray(T_base_tool, dtype=np.float64)
     B = np.asarray(T_cam_board, dtype=np.float64)
     _check(A, B)
-    cands = []
+    cands: list[_Candidate] = []
     # OpenCV's robot-world/hand-eye: cTw_i · wTb = cTg · gTb_i with the pattern as its "world" and
     # the roles of base and gripper swapped (the camera is fixed, the board moves):
     # (T_cam_board_i) · (T_board_tool) = (T_cam_base) · (T_base_tool_i).
@@ -401,71 +403,8 @@ def rotation_spread_deg(Ts: list[np.ndarray] | np.ndarray) -> tuple[float, float
     return biggest, math.degrees(float(s[1])) if s.size > 1 else 0.0
 
 
-# -- transform files ----------------------------------------------------------------------------------
-@dataclass
-class TransformFile:
-    """``T`` maps points of frame ``child`` into frame ``parent`` (T_parent_child)."""
-
-    parent: str
-    child: str
-    T: np.ndarray
-    created: str = ""
-    meta: dict[str, Any] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"format": TRANSFORM_FORMAT, "version": TRANSFORM_VERSION, "parent": self.parent,
-                "child": self.child, "T": [[float(v) for v in row] for row in self.T],
-                "created": self.created or time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "meta": self.meta}
-
-
-def save_transform(path: str | os.PathLike[str], tf: TransformFile) -> Path:
-    p = Path(path)
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(json.dumps(tf.to_dict(), indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, p)
-    return p
-
-
-def load_transform(path: str | os.PathLike[str], parent: str | None = None, child: str | None = None
-                   ) -> TransformFile:
-    """Read a transform file; with ``parent``/``child`` given, the file must be that transform (its
-    inverse is accepted too and inverted)."""
-    from egoguide.common.camera_model import MAX_FILE_BYTES, CalibrationError
-
-    p = Path(path)
-    try:
-        if p.stat().st_size > MAX_FILE_BYTES:
-            raise CalibrationError(f"{p}: larger than {MAX_FILE_BYTES} bytes")
-        d = json.loads(p.read_text(encoding="utf-8"))
-    except OSError as e:
-        raise CalibrationError(f"{p}: cannot read: {e.strerror or e}") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CalibrationError(f"{p}: not valid JSON: {e}") from None
-    if not isinstance(d, dict) or d.get("format") != TRANSFORM_FORMAT:
-        raise CalibrationError(f"{p}: format must be {TRANSFORM_FORMAT!r}")
-    if d.get("version") != TRANSFORM_VERSION:
-        raise CalibrationError(f"{p}: version {d.get('version')!r:.20} is not {TRANSFORM_VERSION}")
-    T = d.get("T")
-    if not (isinstance(T, list) and len(T) == 4 and all(isinstance(r, list) and len(r) == 4 for r in T)):
-        raise CalibrationError(f"{p}: T must be a 4×4 list of lists")
-    try:
-        M = np.array(T, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise CalibrationError(f"{p}: T must hold numbers") from None
-    R = M[:3, :3]
-    if (not np.all(np.isfinite(M)) or np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or abs(np.linalg.det(R) - 1) > 1e-6
-            or np.abs(M[3] - [0, 0, 0, 1]).max() > 0):
-        raise CalibrationError(f"{p}: T is not a rigid transform")
-    par, ch = d.get("parent"), d.get("child")
-    if not isinstance(par, str) or not isinstance(ch, str):
-        raise CalibrationError(f"{p}: parent and child must be frame names")
-    meta = d.get("meta") if isinstance(d.get("meta"), dict) else {}
-    tf = TransformFile(par, ch, M, str(d.get("created", "")), meta)
-    if parent is not None and child is not None and (par, ch) != (parent, child):
-        if (par, ch) == (child, parent):
-            return TransformFile(parent, child, inv(M), tf.created, meta)
-        raise CalibrationError(f"{p}: holds T_{par}_{ch}, not T_{parent}_{child}")
-    return tf
+# -- transform files: the format is read by services (the workstation applies handeye.json at
+# ingest), so it lives in common/transform_file.py; imported above and re-exported for the suite.
 
 
 def describe(T: np.ndarray) -> str:
@@ -477,5 +416,3 @@ def describe(T: np.ndarray) -> str:
             f"({axis[0]:.3f}, {axis[1]:.3f}, {axis[2]:.3f})")
 
 
-def angle_deg(R: np.ndarray) -> float:
-    return math.degrees(rot_angle(R))

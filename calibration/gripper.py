@@ -22,7 +22,7 @@ def add_gripper(sub: argparse._SubParsersAction) -> None:
                     "(e.g. on gauge blocks); fits raw angle -> width (wrap-around aware) and writes the "
                     "calibration file the edge loads (encoder.calibration in edge.toml).")
     p.add_argument("--device", required=True, help="the encoder's device string, as in edge.toml")
-    p.add_argument("--output", "-o", required=True, help="calibration file to write (JSON)")
+    p.add_argument("--out", "-o", required=True, metavar="FILE", help="calibration file to write (JSON)")
     p.add_argument("--open-mm", type=float, help="finger opening when fully open, mm (asked if not given)")
     p.add_argument("--closed-mm", type=float, default=0.0, help="opening when closed, mm (default 0)")
     p.add_argument("--width-mm", type=float, action="append", default=[],
@@ -119,7 +119,7 @@ def cmd_gripper(args: argparse.Namespace, ask: Callable[[str], str] = input,
         except CalibrationError as e:
             out(f"error: {e}")
             return 1
-        path = cal.save(args.output)
+        path = cal.save(args.out)
     finally:
         sensor.close()
     d = "increases" if cal.direction > 0 else "decreases"

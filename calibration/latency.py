@@ -297,10 +297,10 @@ def measure_clock(peer: str, addr: tuple[str, int], count: int = 100, rate_hz: f
             if r is None or not isinstance(r.msg, TimeSyncReply):
                 continue
             m = r.msg
-            t1 = outstanding.pop(m.id, None)
-            if t1 is None or t1 != m.t1_ns:
+            sent_t1 = outstanding.pop(m.id, None)
+            if sent_t1 is None or sent_t1 != m.t1_ns:
                 continue
-            stamps.append((t1, m.t2_ns, m.t3_ns, r.recv_t_ns))
+            stamps.append((sent_t1, m.t2_ns, m.t3_ns, r.recv_t_ns))
     finally:
         t.close()
     if not stamps:
@@ -324,10 +324,10 @@ def read_stamps(path: str | Path) -> dict[str, list[tuple[int, int, int, int]]]:
             if k > 1_000_000:
                 raise CalibrationError(f"{p}: more than a million rows")
             try:
-                s = tuple(int(row[c]) for c in ("t1_ns", "t2_ns", "t3_ns", "t4_ns"))
+                s = (int(row["t1_ns"]), int(row["t2_ns"]), int(row["t3_ns"]), int(row["t4_ns"]))
             except (TypeError, ValueError):
                 raise CalibrationError(f"{p}: row {k + 2}: times must be integers (ns)") from None
-            out.setdefault(row.get("peer") or p.stem, []).append(s)  # type: ignore[arg-type]
+            out.setdefault(row.get("peer") or p.stem, []).append(s)
     return out
 
 
@@ -338,5 +338,3 @@ def pairwise_offsets(stats: list[ClockStats], local: str = "workstation") -> lis
     return [(a, b, clocks[b] - clocks[a]) for i, a in enumerate(names) for b in names[i + 1:]]
 
 
-def rotation_delta_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    return math.degrees(rot_angle(Ra.T @ Rb))

@@ -186,6 +186,7 @@ def save_frames(frames: list[CalibFrame], path: str | Path) -> Path:
             w = csv.writer(fh)
             w.writerow(["name", "x", "y", "z", "qx", "qy", "qz", "qw"])
             for f in posed:
+                assert f.pose is not None  # posed holds only these
                 q = matrix_to_quat(f.pose[:3, :3])
                 w.writerow([f.name, *(f"{v:.9f}" for v in f.pose[:3, 3]), *(f"{v:.9f}" for v in q)])
     for f in frames:

@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from egoguide.calibration.boards import BoardSpec, BoardView
 from egoguide.common.camera_model import CameraModel, look_at
@@ -90,7 +91,7 @@ class BoardRenderer:
         return uv, ok & self.camera.in_image(uv)
 
 
-def rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+def rotation(axis: npt.ArrayLike, angle: float) -> np.ndarray:
     """Rodrigues: rotation matrix about ``axis`` by ``angle`` radians."""
     a = np.asarray(axis, dtype=np.float64)
     a = a / np.linalg.norm(a)
@@ -135,11 +136,6 @@ def calibration_views(camera: CameraModel, board: BoardSpec, n: int, rng: np.ran
         R = rotation(R[:, 2], rng.uniform(-0.5, 0.5)) @ R
         poses.append(pose_from(R, target - R @ centre))
     return poses
-
-
-def random_rotation(rng: np.random.Generator, max_angle: float = math.pi) -> np.ndarray:
-    axis = rng.normal(size=3)
-    return rotation(axis, rng.uniform(-max_angle, max_angle))
 
 
 def rig_motion(duration_s: float, rate_hz: float, seed: int = 0, amplitude_deg: float = 25.0

@@ -32,14 +32,12 @@ generated edge and workstation configs), ``stats.txt``, ``stats.json``, ``episod
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import os
 import queue
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -49,6 +47,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
+
+from egoguide.hw.testing import ServiceProcess
 
 PY = [sys.executable, "-m", "egoguide.cli.main"]
 RIG = "edge-emu"  # the sender id write_rig_config gives the edge
@@ -67,7 +67,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="guided (default): the person picks starts by the live novelty")
     p.add_argument("--partial", type=float, default=0.0, metavar="P", help="share of episodes started mid-task")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", help="output folder (default ./egoguide-demo/<date>-<time>)")
+    p.add_argument("--out", "-o", metavar="DIR", help="output folder (default ./egoguide-demo/<date>-<time>)")
     p.add_argument("--seconds-per-episode", type=float, default=40.0, metavar="S",
                    help="cut a demonstration after S seconds (default 40: let the person finish)")
     p.add_argument("--dwell", type=float, default=0.8, help="seconds the person holds each candidate start")
@@ -90,86 +90,40 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 # ---- processes ---------------------------------------------------------------------------------------
 
-def _free_udp_ports(n: int) -> list[int]:
-    """n distinct free UDP ports on 127.0.0.1 (held together while picking, so they differ)."""
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
-def _die_with_parent() -> Callable[[], None] | None:
-    """A preexec function asking Linux to SIGTERM the child if the demo dies (even by SIGKILL)."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        prctl = libc.prctl
-    except (OSError, AttributeError):
-        return None
-    PR_SET_PDEATHSIG = 1
-
-    def fn() -> None:
-        prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
-
-    return fn
-
-
-class Child:
-    """One process of the rig: its own process group, its own sd_notify socket, its log file."""
+class Child(ServiceProcess):
+    """One process of the rig (``egoguide.hw.testing.ServiceProcess``): its own process group, signalled
+    as one; its own sd_notify socket; its log file; Linux's parent-death signal, so a demo killed even
+    by SIGKILL leaves nothing running. ``capture``: its stdout is a pipe the demo reads (the headset's
+    printed guidance), copied into the log as it is read."""
 
     def __init__(self, name: str, argv: list[str], log_path: Path, run_dir: Path, env: dict[str, str],
                  capture: bool = False) -> None:
-        self.name = name
-        self.argv = argv
-        self.log_path = log_path
+        super().__init__(argv, run_dir, name, env=env, log=log_path, group=True, die_with_parent=True,
+                         pipe_stdout=capture)
+        self.log = open(log_path, "ab")  # noqa: SIM115 - the reader thread appends the captured stdout
         self.ready = False
         self.status = ""
-        self.sock_path = run_dir / f"{name}.notify"
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(str(self.sock_path))
-        self.sock.setblocking(False)
-        cenv = {**env, "NOTIFY_SOCKET": str(self.sock_path)}
-        self.log = open(log_path, "wb")
-        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE if capture else self.log,
-                                     stderr=subprocess.STDOUT, env=cenv, process_group=0,
-                                     preexec_fn=_die_with_parent(), stdin=subprocess.DEVNULL)
 
     def poll_notify(self) -> None:
-        while True:
-            try:
-                data = self.sock.recv(4096)
-            except (BlockingIOError, OSError):
-                return
-            for line in data.decode("utf-8", "replace").splitlines():
-                if line == "READY=1":
-                    self.ready = True
-                elif line.startswith("STATUS="):
-                    self.status = line[7:]
+        for line in self.notify.receive():
+            if line == "READY=1":
+                self.ready = True
+            elif line.startswith("STATUS="):
+                self.status = line[7:]
 
     @property
     def alive(self) -> bool:
         return self.proc.poll() is None
 
-    def signal_group(self, sig: int) -> None:
-        try:
-            os.killpg(self.proc.pid, sig)
-        except (ProcessLookupError, PermissionError):
-            pass
-
-    def stop(self, timeout: float) -> int | None:
+    def shutdown(self, timeout: float) -> int | None:
         """SIGTERM the process group, wait, then SIGKILL whatever is left of it."""
         if self.alive:
-            self.signal_group(signal.SIGTERM)
+            self.send_signal(signal.SIGTERM)
             try:
                 self.proc.wait(timeout=timeout)
             except subprocess.TimeoutExpired:
                 pass
-        self.signal_group(signal.SIGKILL)  # stragglers in the group, and the process if it ignored SIGTERM
+        self.send_signal(signal.SIGKILL)  # stragglers in the group, and the process if it ignored SIGTERM
         try:
             self.proc.wait(timeout=5)
         except subprocess.TimeoutExpired:
@@ -177,19 +131,8 @@ class Child:
         return self.proc.returncode
 
     def close(self) -> None:
-        self.sock.close()
-        try:
-            self.sock_path.unlink()
-        except OSError:
-            pass
+        super().close()
         self.log.close()
-
-    def tail(self, n: int = 15) -> str:
-        try:
-            lines = self.log_path.read_text(errors="replace").splitlines()
-        except OSError:
-            return "(no log)"
-        return "\n".join("    | " + ln for ln in lines[-n:]) or "    | (empty)"
 
 
 # ---- what the headset prints -------------------------------------------------------------------------
@@ -334,7 +277,9 @@ class Demo:
         for sub in ("config", "logs"):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
         self.run_dir = Path(tempfile.mkdtemp(prefix="egoguide-demo-"))  # notify sockets: short paths
-        ws, ctrl, hs, gd, state, exumi = _free_udp_ports(6)
+        from egoguide.hw.testing import free_ports
+
+        ws, ctrl, hs, gd, state, exumi = free_ports(6)
         self.ports = {"workstation": ws, "control": ctrl, "headset": hs, "guidance": gd, "state": state,
                       "exumi": exumi}
         self.session = f"demo-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -608,7 +553,7 @@ min_items = 10  # a small demo: novelty from the third episode on (the default, 
         for name, timeout in (("edge", 10.0), ("headset", 5.0), ("workstation", 30.0)):
             c = self.children.get(name)
             if c is not None:
-                rcs[name] = c.stop(timeout)
+                rcs[name] = c.shutdown(timeout)
         for c in self.children.values():
             c.close()
         if getattr(self, "run_dir", None) is not None:
@@ -666,7 +611,7 @@ min_items = 10  # a small demo: novelty from the third episode on (the default, 
         if bad:
             raise DemoError(f"stored episodes fail verification: {', '.join(bad)}")
         self.say(f"next: egoguide dataset list --store {self.root / 'store'}\n"
-                 f"      egoguide dataset export {self.root / 'lerobot'} --store {self.root / 'store'}")
+                 f"      egoguide dataset export --store {self.root / 'store'} --out {self.root / 'lerobot'}")
         if not acc:
             raise DemoError(f"no episode was accepted ({len(rej)} rejected); see egoguide dataset list --store "
                             f"{self.root / 'store'}")

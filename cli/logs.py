@@ -20,7 +20,7 @@ def setup_logging(verbose: int = 0) -> None:
     handler: logging.Handler | None = None
     if under_systemd():
         try:
-            from systemd.journal import JournalHandler  # type: ignore[import-not-found]
+            from systemd.journal import JournalHandler
 
             handler = JournalHandler(SYSLOG_IDENTIFIER=os.path.basename(sys.argv[0]) or "egoguide")
             handler.setFormatter(logging.Formatter("%(name)s: %(message)s"))

@@ -4,8 +4,19 @@ so ``egoguide edge run`` on a Pi never imports torch and a missing extra gives a
 One way to add a command: a package's ``cli.py`` defines ``register(subparsers)``, which adds the
 command's parser(s) and sets ``func`` on each; ``COMMANDS`` below names the module. A module may add
 several top-level commands (``egoguide.workstation.cli`` adds ``workstation``, ``dataset`` and
-``replay``); it is imported once. Flags mean the same everywhere: ``--config FILE`` (a TOML file),
-``--out PATH`` (what the command writes), ``--json`` (machine-readable output), ``--seed N``.
+``replay``); it is imported once.
+
+Flags mean the same everywhere, spelt one way:
+
+- ``--config/-c FILE``: the command's TOML config (read by ``egoguide.common.config``: unknown keys are
+  errors); ``train --config`` also takes a checkpoint's JSON ``PolicyConfig``;
+- ``--out/-o PATH``: what the command writes (a file or a folder), never a positional argument;
+- ``--json``: print machine-readable JSON instead of the table (a switch, never a file name);
+- ``--seed N``: the random seed;
+- ``--key-file FILE``: the HMAC key of the links;
+- ``--store DIR``: the episode store read (or recorded into).
+
+Positional arguments are only what a command reads (``replay SESSION_LOG``, ``protocol FILE``).
 """
 
 from __future__ import annotations

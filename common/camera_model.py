@@ -94,6 +94,7 @@ class CameraModel(ABC):
     model: str = ""
     width: int
     height: int
+    _theta_max: float  # each model's __init__ sets it: the widest projectable ray angle
 
     @property
     @abstractmethod
@@ -167,7 +168,7 @@ class CameraModel(ABC):
 
     def ray_angle_limit(self) -> float:
         """Largest angle (radians) from the optical axis at which a ray can still be projected."""
-        return float(self._theta_max)  # type: ignore[attr-defined]
+        return float(self._theta_max)
 
     def to_dict(self) -> dict[str, Any]:
         return camera_to_dict(self)
@@ -427,7 +428,8 @@ def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)) -> np.ndarray:
+def look_at(eye: np.ndarray, target: np.ndarray,
+            up: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 1.0)) -> np.ndarray:
     """T_world_cam of a camera at ``eye`` whose optical axis points at ``target`` (OpenCV axes:
     image x to the right, image y towards -up)."""
     eye = np.asarray(eye, dtype=np.float64)

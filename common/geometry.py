@@ -17,11 +17,6 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
-def quat_conj(q: np.ndarray) -> np.ndarray:
-    q = np.asarray(q, dtype=float)
-    return np.concatenate([-q[..., :3], q[..., 3:]], axis=-1)
-
-
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
@@ -150,7 +145,7 @@ def pose_to_matrix(p: Pose) -> np.ndarray:
 def matrix_to_pose(t: np.ndarray) -> Pose:
     t = np.asarray(t, dtype=float)
     q = matrix_to_quat(t[:3, :3])
-    return Pose(tuple(float(x) for x in t[:3, 3]), tuple(float(x) for x in q))  # type: ignore[arg-type]
+    return Pose(tuple(float(x) for x in t[:3, 3]), tuple(float(x) for x in q))  # type: ignore[arg-type]  # 3 + 4 numbers: a 4x4 matrix
 
 
 def interpolate_pose(p0: np.ndarray, q0: np.ndarray, p1: np.ndarray, q1: np.ndarray, u: float

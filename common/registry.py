@@ -22,7 +22,7 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import metadata
-from typing import Any, Generic, TypeVar
+from typing import Any, Generic, TypeVar, overload
 from urllib.parse import parse_qsl, unquote, urlsplit
 
 log = logging.getLogger(__name__)
@@ -87,9 +87,20 @@ class DeviceURL:
     def has(self, name: str) -> bool:
         return name in self.options
 
+    @overload
+    def get_str(self, name: str, default: str) -> str: ...
+    @overload
+    def get_str(self, name: str, default: None = None) -> str | None: ...
+
     def get_str(self, name: str, default: str | None = None) -> str | None:
         self._used.add(name)
         return self.options.get(name, default)
+
+    @overload
+    def get_int(self, name: str, default: int, lo: int | None = None, hi: int | None = None) -> int: ...
+    @overload
+    def get_int(self, name: str, default: None = None, lo: int | None = None, hi: int | None = None
+                ) -> int | None: ...
 
     def get_int(self, name: str, default: int | None = None, lo: int | None = None, hi: int | None = None
                 ) -> int | None:
@@ -104,6 +115,12 @@ class DeviceURL:
         if (lo is not None and n < lo) or (hi is not None and n > hi):
             raise DeviceURLError(f"{self.text}: option {name}={n} outside {lo}..{hi}")
         return n
+
+    @overload
+    def get_float(self, name: str, default: float, lo: float | None = None, hi: float | None = None) -> float: ...
+    @overload
+    def get_float(self, name: str, default: None = None, lo: float | None = None, hi: float | None = None
+                  ) -> float | None: ...
 
     def get_float(self, name: str, default: float | None = None, lo: float | None = None,
                   hi: float | None = None) -> float | None:
@@ -188,7 +205,7 @@ class Registry(Generic[T]):
             raise BackendUnavailable(f"{self.kind} backend {scheme}:// needs {need} ({e})") from None
         fn = getattr(mod, attr)
         self._targets[scheme] = fn
-        return fn  # type: ignore[no-any-return]
+        return fn
 
     def open(self, url: str | DeviceURL, **kwargs: Any) -> T:
         """Create (not yet start) the device a string names. Unknown options raise DeviceURLError."""

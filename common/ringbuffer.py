@@ -74,9 +74,6 @@ class TimeRing(Generic[T]):
         with self._lock:
             return (self._t[0], self._v[0]) if self._t else None
 
-    def latest_time_unlocked(self) -> int | None:
-        """For ``wait_for`` predicates, which already hold the lock."""
-        return self._t[-1] if self._t else None
 
     def bracket(self, t_ns: int) -> tuple[tuple[int, T] | None, tuple[int, T] | None]:
         """The last sample at or before ``t_ns`` and the first one after it (either may be None)."""

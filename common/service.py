@@ -40,10 +40,10 @@ _MAX_STATUS = 200  # systemctl status shows one line; keep it short enough to re
 
 def _systemd_notify() -> Callable[[str], bool] | None:
     try:
-        from systemd import daemon  # type: ignore[import-not-found]
+        from systemd import daemon
     except ImportError:
         return None
-    return daemon.notify  # type: ignore[no-any-return]
+    return daemon.notify
 
 
 class Notifier:
@@ -139,6 +139,26 @@ def watchdog_interval_s(environ: dict[str, str] | None = None) -> float | None:
     except ValueError:
         return None
     return n / 2e6 if n > 0 else None
+
+
+def die_with_parent() -> Callable[[], None] | None:
+    """A ``preexec_fn`` asking Linux to SIGTERM the child when its parent dies, SIGKILL included (for
+    children in their own session or process group, which nothing else would stop): ``egoguide demo``,
+    ``egoguide emulate rig``. None where prctl is not available."""
+    import ctypes
+
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    parent = os.getpid()
+
+    def fn() -> None:
+        prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # the parent died between fork and prctl
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    return fn
 
 
 class Service:

@@ -1,30 +1,27 @@
 """The edge configuration: a TOML file (deploy/edge.example.toml documents every key) read into
-dataclasses. Unknown sections or keys are errors, so a typo never silently falls back to a default."""
+dataclasses by the common loader (``egoguide.common.config``). Unknown sections or keys are errors, so a
+typo never silently falls back to a default."""
 
 from __future__ import annotations
 
-import dataclasses
-import logging
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from egoguide.common.config import INTERNAL, from_dict, read_toml
+from egoguide.common.config import ConfigError as BaseConfigError
 from egoguide.edge.merge import MergeConfig
 from egoguide.edge.webconfig import WebSection
 from egoguide.protocol.channels import (
     EDGE_CONTROL_PORT,
     EDGE_FRAME_PORT,
     EXUMI_PORT,
-    HEADSET_GUIDANCE_PORT,
     HEADSET_PORT,
 )
 
-log = logging.getLogger(__name__)
 
-
-class ConfigError(ValueError):
-    pass
+class ConfigError(BaseConfigError):
+    """A bad edge config (the common ``ConfigError``, so callers may catch either)."""
 
 
 @dataclass
@@ -42,6 +39,7 @@ class CameraSection:
     device: str = "v4l2:///dev/video0?width=640&height=480&fps=20"  # "" = no wrist camera
     jpeg_quality: int = 80
     resize: str = ""  # "WxH" to resize before encoding, "" = as captured
+    jpeg_passthrough: bool = True  # an MJPG camera's own JPEG is sent as it is when no resize is asked for
     # camera-to-pose delay from `egoguide calibrate latency`: subtracted from each frame's capture time
     # before pairing; a missing file means no delay
     latency_file: str = "/var/lib/egoguide/latency.json"
@@ -61,7 +59,7 @@ class HeadsetSection:
     bind: str = f"0.0.0.0:{HEADSET_PORT}"
     exumi_bind: str = f"0.0.0.0:{EXUMI_PORT}"  # exUMI text datagrams; "" = off
     address: str = ""  # the headset's IP; "" = learn it from its packets
-    guidance_port: int = HEADSET_GUIDANCE_PORT
+    guidance_port: int = 0  # 0: reply to the headset packets' source port (hw/headset/link.py)
     sync_fast_hz: float = 10.0
     sync_slow_hz: float = 5.0
     clock_jump_ms: float = 250.0
@@ -83,7 +81,7 @@ class EdgeConfig:
     workstation: WorkstationSection = field(default_factory=WorkstationSection)
     merge: MergeConfig = field(default_factory=MergeConfig)
     web: WebSection = field(default_factory=WebSection)
-    source: str = ""  # the file it came from
+    source: str = field(default="", metadata=INTERNAL)  # the file it came from (set by the loader)
 
     def resize(self) -> tuple[int, int] | None:
         r = self.camera.resize.strip().lower()
@@ -94,8 +92,12 @@ class EdgeConfig:
             raise ConfigError(f"camera.resize must be WxH like 320x240, not {self.camera.resize!r}")
         return int(w), int(h)
 
+    def validate(self) -> None:
+        """What dataclass types cannot say (the loader runs it after building the config)."""
+        self.check()
+
     def check(self) -> EdgeConfig:
-        """Validate what dataclass types cannot say."""
+        """Validate what dataclass types cannot say; returns the config."""
         if not 1 <= self.camera.jpeg_quality <= 100:
             raise ConfigError("camera.jpeg_quality must be 1..100")
         if self.encoder.rate_hz < 100 or self.encoder.rate_hz > 2000:
@@ -117,69 +119,19 @@ def parse_hostport(text: str, what: str) -> tuple[str, int]:
     return host or "0.0.0.0", int(port)
 
 
-def _fill(cls: type, data: Any, where: str) -> Any:
-    if not isinstance(data, dict):
-        raise ConfigError(f"[{where}] must be a table")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise ConfigError(f"[{where}]: unknown key(s) {', '.join(unknown)}; known: {', '.join(fields)}")
-    kw: dict[str, Any] = {}
-    defaults = cls()
-    for k, v in data.items():
-        want = type(getattr(defaults, k))
-        if want is float and isinstance(v, int) and not isinstance(v, bool):
-            v = float(v)
-        if not isinstance(v, want) or (want is int and isinstance(v, bool)):
-            raise ConfigError(f"[{where}] {k} must be {want.__name__}, not {type(v).__name__} ({v!r})")
-        kw[k] = v
-    try:
-        return cls(**kw)
-    except ValueError as e:
-        raise ConfigError(f"[{where}]: {e}") from None
-
-
-SECTIONS = {"edge": EdgeSection, "camera": CameraSection, "encoder": EncoderSection, "headset": HeadsetSection,
-            "workstation": WorkstationSection, "merge": MergeConfig, "web": WebSection}
-
-
-def _legacy_merge(merge: Any, where: str) -> Any:
-    """``[merge] max_wait_ms`` (how long the edge once waited for the headset sample after a frame) is
-    replaced by the merge queue's ``merge_delay_ms``. 0 meant "never wait, lowest latency", which is
-    ``merge_delay_ms = 0`` now; any other value is covered by the delay. Accepted, with a warning."""
-    if not isinstance(merge, dict) or "max_wait_ms" not in merge:
-        return merge
-    merge = dict(merge)
-    v = merge.pop("max_wait_ms")
-    if v == 0 and not isinstance(v, bool) and "merge_delay_ms" not in merge:
-        merge["merge_delay_ms"] = 0.0
-        log.warning("%s[merge] max_wait_ms is obsolete: max_wait_ms = 0 read as merge_delay_ms = 0 (merge at once)",
-                    where)
-    else:
-        log.warning("%s[merge] max_wait_ms is obsolete and ignored: frames wait up to merge_delay_ms "
-                    "(default 60) for the headset sample and head image after them", where)
-    return merge
-
-
 def config_from_dict(d: dict[str, Any], source: str = "") -> EdgeConfig:
-    unknown = sorted(set(d) - set(SECTIONS))
-    if unknown:
-        raise ConfigError(f"unknown section(s) {', '.join(unknown)}; known: {', '.join(SECTIONS)}")
-    if "merge" in d:
-        d = {**d, "merge": _legacy_merge(d["merge"], f"{source}: " if source else "")}
-    parts = {name: _fill(cls, d.get(name, {}), name) for name, cls in SECTIONS.items()}
-    return EdgeConfig(**parts, source=source).check()
+    """An ``EdgeConfig`` from the tables of an edge config (``source``: the file, for messages)."""
+    cfg = from_dict(EdgeConfig, d, file=source, error=ConfigError)
+    cfg.source = source
+    return cfg
 
 
 def load_config(path: str | Path) -> EdgeConfig:
     p = Path(path)
     try:
-        d = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such config file (start from deploy/edge.example.toml)") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{p}: not valid TOML: {e}") from None
-    try:
-        return config_from_dict(d, str(p))
+        data = read_toml(p, ConfigError)
     except ConfigError as e:
-        raise ConfigError(f"{p}: {e}") from None
+        if not p.exists():
+            raise ConfigError(f"{e} (start from deploy/edge.example.toml)", file=str(p)) from None
+        raise
+    return config_from_dict(data, str(p))

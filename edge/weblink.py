@@ -353,12 +353,12 @@ class HeadsetMux(Transport):
         self._turn = False
 
     @property
-    def stats(self) -> TransportStats:  # type: ignore[override]
+    def stats(self) -> TransportStats:  # type: ignore[override]  # read-only merge of the two; Transport's is a plain attribute
         return _merged(self.udp.stats, self.ws.stats)
 
     @property
     def local_addr(self) -> Addr:
-        return self.udp.local_addr  # type: ignore[no-any-return]
+        return self.udp.local_addr
 
     @property
     def key(self) -> Any:

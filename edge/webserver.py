@@ -187,8 +187,12 @@ class HeadsetWebServer:
     def stop(self) -> None:
         loop, fut = self._loop, self._stopping
         if loop is not None and fut is not None:
+            def finish() -> None:
+                if not fut.done():
+                    fut.set_result(None)
+
             try:
-                loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(None))
+                loop.call_soon_threadsafe(finish)
             except RuntimeError:
                 pass
         if self._thread is not None:
@@ -293,6 +297,7 @@ class HeadsetWebServer:
             await self._refuse(conn, BAD_HELLO, "the first message must be a JSON hello: "
                                                 '{"op": "pair", "code": ...} or {"op": "hello", "token": ...}')
             return
+        token: Any  # a resumed page's is whatever it sent (pairing checks it), echoed in the welcome
         try:
             with self._lock:
                 if hello["op"] == "pair":

@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 
 from egoguide.hw.emulate import (
-    _free_ports,
     _hostport,
     _loopback_only,
     add_headset_args,
@@ -127,13 +126,15 @@ def cmd_encoder(args: argparse.Namespace) -> int:
 
 
 def cmd_rig(args: argparse.Namespace) -> int:
-    from egoguide.common.service import Service
+    from egoguide.common.service import Service, die_with_parent
 
     _loopback_only(args.workstation, "--workstation")
     d = Path(args.dir) if args.dir else Path(tempfile.mkdtemp(prefix="egoguide-rig-"))
     d.mkdir(parents=True, exist_ok=True)
     if args.ports == "auto":
-        a = _free_ports(4)
+        from egoguide.hw.testing import free_ports
+
+        a = free_ports(4)
         ports = {"headset": a[0], "guidance": a[1], "control": a[2], "exumi": a[3]}
     else:
         ports = {"headset": HEADSET_PORT, "guidance": HEADSET_GUIDANCE_PORT, "control": EDGE_CONTROL_PORT,
@@ -160,11 +161,11 @@ def cmd_rig(args: argparse.Namespace) -> int:
         for name in ("encoder", "headset", "edge"):
             log_f = open(d / f"{name}.log", "wb")
             procs[name] = subprocess.Popen(cmds[name], stdout=log_f, stderr=subprocess.STDOUT, env=env,
-                                           start_new_session=True)
+                                           start_new_session=True, preexec_fn=die_with_parent())
             log_f.close()
             if name == "encoder":
-                end = time.monotonic() + 10
-                while not link.exists() and time.monotonic() < end and procs[name].poll() is None:
+                ready_by = time.monotonic() + 10
+                while not link.exists() and time.monotonic() < ready_by and procs[name].poll() is None:
                     time.sleep(0.05)
         print(f"emulated rig in {d}\n"
               f"  EdgeFrames + DeviceStatus -> udp {args.workstation[0]}:{args.workstation[1]}"
@@ -182,16 +183,16 @@ def cmd_rig(args: argparse.Namespace) -> int:
             svc.wait(0.2)
     finally:
         for name in ("edge", "headset", "encoder"):  # the edge first, so it does not see its devices vanish
-            p = procs.get(name)
-            if p is None:
+            proc = procs.get(name)
+            if proc is None:
                 continue
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
             try:
-                p.wait(timeout=5)
+                proc.wait(timeout=5)
             except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+                proc.kill()
+                proc.wait()
         svc.stop()
     failed = [n for n, p in procs.items() if p.returncode not in (0, -signal.SIGTERM)]
     return 1 if failed else 0

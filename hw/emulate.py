@@ -98,18 +98,6 @@ def headset_config(args: argparse.Namespace):
         quiet=getattr(args, "quiet", False))
 
 
-def _free_ports(n: int) -> list[int]:
-    socks, ports = [], []
-    for _ in range(n):
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-        ports.append(s.getsockname()[1])
-    for s in socks:
-        s.close()
-    return ports
-
-
 def rig_calibration(closed: int = 3900, span: int = 1000, open_width_m: float = 0.088):
     """The calibration of the emulated encoder's gripper (what `calibrate gripper` would measure)."""
     from egoguide.hw.rotary import GripperCalibration

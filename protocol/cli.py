@@ -14,7 +14,7 @@ from egoguide.protocol import fuzz
 from egoguide.protocol.fuzz import STARTUP_S, _have_atheris, _report, _reproduce, _run_all, _select, targets
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "fuzz", help="fuzz every decoder (coverage-guided with atheris where installed)",
         description=str(fuzz.__doc__).split("\n\n")[0] + " Any exception other than ProtocolError, any hang and any "

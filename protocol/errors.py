@@ -6,6 +6,8 @@ checks in it, so a bad datagram can be counted and dropped without taking a rece
 
 from __future__ import annotations
 
+from typing import Any
+
 
 class ProtocolError(ValueError):
     """A message could not be accepted. ``code`` names the cause (see ``CODES``)."""
@@ -17,7 +19,7 @@ class ProtocolError(ValueError):
         if code is not None:
             self.code = code
 
-    def __reduce__(self):  # keep the code across pickling (multiprocessing workers)
+    def __reduce__(self) -> tuple[Any, ...]:  # keep the code across pickling (multiprocessing workers)
         return (self.__class__, (str(self),), {"code": self.code})
 
 

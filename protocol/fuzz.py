@@ -168,9 +168,10 @@ def _seeds_envelope_key() -> list[bytes]:
 
 
 def _body_prefix(type_name: str) -> bytes:
-    head = msgpack.packb({"v": [1, 0], "type": type_name, "src": "fuzz", "epoch": 1, "seq": 1, "t": 0,
+    head: bytes = msgpack.packb({"v": [1, 0], "type": type_name, "src": "fuzz", "epoch": 1, "seq": 1, "t": 0,
                           "clk": "fuzz"}, use_bin_type=True)
-    return bytes([head[0] + 1]) + head[1:] + msgpack.packb("body")
+    key: bytes = msgpack.packb("body")  # (msgpack has no type hints: annotated)
+    return bytes([head[0] + 1]) + head[1:] + key
 
 
 def _body_target(type_name: str) -> Target:
@@ -276,7 +277,7 @@ _REPLAY = {"size": 32, "max_senders": 4, "forget_after_s": 1.0}
 def _run_replay(data: bytes) -> None:
     """ReplayWindow against a set-based reference model of SPEC.md §3.3; every decision must agree."""
     now = [0.0]
-    w = ReplayWindow(clock=lambda: now[0], **_REPLAY)  # type: ignore[arg-type]
+    w = ReplayWindow(clock=lambda: now[0], **_REPLAY)  # type: ignore[arg-type]  # mixed int/float values: mypy types the dict float
     size, cap, forget = _REPLAY["size"], _REPLAY["max_senders"], _REPLAY["forget_after_s"]
     model: OrderedDict[str, list[Any]] = OrderedDict()  # sender -> [epoch, highest, seen set, last time]
 
@@ -459,7 +460,8 @@ def _mutate_structure(data: bytes, rnd: random.Random) -> bytes | None:
         return rnd.choice(_LEAVES) if rnd.random() < 0.7 else [o]
 
     try:
-        return msgpack.packb(walk(obj, 0), use_bin_type=True)  # type: ignore[no-any-return]
+        packed: bytes = msgpack.packb(walk(obj, 0), use_bin_type=True)
+        return packed
     except Exception:
         return None
 

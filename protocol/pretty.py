@@ -66,7 +66,7 @@ def _from(tp: Any, v: Any, where: str) -> Any:
     if tp is Pose:
         if not (isinstance(v, list) and len(v) == 7):
             raise ValueError(f"{where}: a pose is a list of 7 numbers")
-        return Pose(tuple(float(x) for x in v[:3]), tuple(float(x) for x in v[3:]))  # type: ignore[arg-type]
+        return Pose(tuple(float(x) for x in v[:3]), tuple(float(x) for x in v[3:]))  # type: ignore[arg-type]  # 3 + 4 numbers: the length is checked above
     if tp is Image:
         return Image(base64.b64decode(v["data_b64"]), int(v["w"]), int(v["h"]), v.get("fmt", "jpeg"))
     if tp is np.ndarray:

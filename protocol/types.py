@@ -66,9 +66,6 @@ class Pose:
     def identity(cls) -> Pose:
         return cls()
 
-    @classmethod
-    def from_list(cls, v: Any, limits: Limits = DEFAULT_LIMITS, name: str = "pose") -> Pose:
-        return pose_from_wire(v, limits, name)
 
     def to_list(self) -> list[float]:
         """The wire form, validated (finite, unit quaternion)."""
@@ -113,8 +110,6 @@ class Pose:
         return cls((float(t[0]), float(t[1]), float(t[2])), (x / n, y / n, z / n, w / n))
 
 
-
-
 def _pose_numbers(v: Any, limits: Limits, name: str) -> list[float]:
     """Type-check and convert the 7 numbers one by one (slow path: ints, errors)."""
     if type(v) is not list or len(v) != 7:
@@ -148,7 +143,7 @@ def _pose_slow(v: Any, limits: Limits, name: str) -> Pose:
     p.position = (x, y, z)
     p.orientation = _unit(qx, qy, qz, qw, limits, name)
     p.__class__ = Pose
-    return p  # type: ignore[no-any-return]
+    return p  # type: ignore[no-any-return]  # a _PoseBuilder whose class is now Pose
 
 
 def pose_from_wire(v: Any, limits: Limits, name: str = "pose") -> Pose:
@@ -171,14 +166,14 @@ def pose_from_wire(v: Any, limits: Limits, name: str = "pose") -> Pose:
                 p.position = (x, y, z)
                 p.orientation = (qx, qy, qz, qw)
                 p.__class__ = Pose
-                return p  # type: ignore[no-any-return]
+                return p  # type: ignore[no-any-return]  # a _PoseBuilder whose class is now Pose
             if _Q_LO <= n2 <= _Q_HI and limits.quaternion_tolerance == _Q_TOL:  # float32 senders
                 n = _sqrt(n2)
                 p = _new(_PoseBuilder)
                 p.position = (x, y, z)
                 p.orientation = (qx / n, qy / n, qz / n, qw / n)
                 p.__class__ = Pose
-                return p  # type: ignore[no-any-return]
+                return p  # type: ignore[no-any-return]  # a _PoseBuilder whose class is now Pose
     return _pose_slow(v, limits, name)
 
 
@@ -280,9 +275,6 @@ class Image:
     height: int
     format: str = "jpeg"
 
-    @classmethod
-    def from_wire(cls, v: Any, limits: Limits = DEFAULT_LIMITS, name: str = "image") -> Image:
-        return image_from_wire(v, limits, name)
 
     def to_wire(self) -> dict[str, Any]:
         return image_to_wire(self)
@@ -357,7 +349,7 @@ def image_from_wire(v: Any, limits: Limits, name: str = "image") -> Image:
                 img.height = h
                 img.format = "jpeg"
                 img.__class__ = Image
-                return img  # type: ignore[no-any-return]
+                return img  # type: ignore[no-any-return]  # an _ImageBuilder whose class is now Image
     raise _image_error(v, limits, name)
 
 

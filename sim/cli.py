@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from egoguide.sim.collect import DROPOUT_S, CollectConfig, CollectResult, EpisodeTruth, _prob, _size, collect
-from egoguide.sim.eval import EvalConfig, evaluate_spec, same_layouts, table
+from egoguide.sim.eval import EvalConfig, TrialResult, evaluate_spec, same_layouts, table
 
 
 def _doc(module: str) -> str:
@@ -49,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--mode", choices=["hand", "robot"], default="hand")
     s.add_argument("--size", type=int, default=224, help="image side in pixels (default 224)")
     s.add_argument("--stage", type=int, default=0, help="start this many subgoals into the task")
-    s.add_argument("--out", required=True, help="folder for wrist.png, head.png, ego.png")
+    s.add_argument("--out", "-o", required=True, metavar="DIR", help="folder for wrist.png, head.png, ego.png")
     s.set_defaults(func=cmd_snapshot)
 
     h = ss.add_parser("headset", help="a simulated person at the rig: world + demonstrator + headset emulator")
@@ -68,11 +68,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--start-delay", type=float, default=0.0, help="stand still this long before the first episode")
     h.add_argument("--max-episode-s", type=float, default=40.0, help="cut a demonstration after this long")
     h.add_argument("--quiet", action="store_true", help="do not print received guidance")
+    h.add_argument("--controller-mount", metavar="FILE",
+                   help="a transform file (T_controller_tool, as handeye.json): the controller sits on this mount, "
+                        "so the headset streams the tool pose through its inverse (default: the controller is "
+                        "the tool point)")
     h.set_defaults(func=cmd_headset)
     add_collect(ss)
+    add_pretrain_encoder(ss)
 
     e = ss.add_parser("ego-calibration", help="write the simulated ego camera's calibration file (T^H)")
-    e.add_argument("out")
+    e.add_argument("--out", "-o", required=True, metavar="FILE", help="the calibration file to write (JSON)")
     e.add_argument("--ego-setting", type=int, default=1)
     e.set_defaults(func=cmd_ego_calibration)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
@@ -82,7 +87,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_tasks(args: argparse.Namespace) -> int:
     from egoguide.sim.tasks import TASKS
 
-    rows = []
+    rows: list[dict[str, Any]] = []
     for name, t in TASKS.items():
         x0, x1, y0, y1 = t.region
         rows.append({"task": name, "description": t.description,
@@ -138,6 +143,15 @@ def cmd_headset(args: argparse.Namespace) -> int:
     args.task = task
     cfg = headset_config(args)
     _loopback_only(cfg.edge, "--edge")
+    mount = None
+    if args.controller_mount:
+        from egoguide.common.transform_file import load_transform
+
+        try:
+            mount = load_transform(args.controller_mount, "controller", "tool").T
+        except ValueError as e:
+            print(f"egoguide sim headset: {e}", file=sys.stderr)
+            return 2
     session = LiveSession(task, args.mode, seed=args.seed, partial=args.partial, episodes=args.episodes,
                           dwell_s=args.dwell, settle_s=min(0.6, 0.6 * args.dwell), budget_s=args.budget,
                           idle_s=args.idle, start_delay_s=args.start_delay, max_episode_s=args.max_episode_s)
@@ -149,7 +163,7 @@ def cmd_headset(args: argparse.Namespace) -> int:
         return 1
     svc = Service("sim-headset")
     svc.install_signal_handlers()
-    emu = SimHeadsetEmulator(cfg, rig)
+    emu = SimHeadsetEmulator(cfg, rig, controller_mount=mount)
     emu.start()
     print(f"sim headset: {task} ({args.mode}{f', partial {args.partial:g}' if args.partial else ''}); "
           f"HeadsetPackets at {cfg.rate_hz:g} Hz to {cfg.edge[0]}:{cfg.edge[1]}; world state on "
@@ -190,10 +204,10 @@ def register_eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--time-limit", type=float, default=0.0, help="seconds per trial (default: per task)")
     p.add_argument("--camera-size", type=int, default=0, help="rendered image side (default: the policy's input)")
     p.add_argument("--ego-setting", type=int, default=1, help="fixed egocentric camera placement (1, 2, 3)")
-    p.add_argument("--steps-per-inference", type=int, default=1)
+    p.add_argument("--steps-per-inference", type=int, default=0, help="ticks per policy call (0: half the chunk)")
     p.add_argument("--inference-latency", type=float, default=0.03, help="simulated seconds per policy call")
     p.add_argument("--store", help="record every rollout into this store")
-    p.add_argument("--json", help="write the results here")
+    p.add_argument("--out", "-o", metavar="FILE", help="write the results here (JSON)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (default 1: batch-1 inference on a shared CPU is fastest so)")
@@ -224,21 +238,22 @@ def cmd_eval(args: argparse.Namespace) -> int:
                          steps_per_inference=args.steps_per_inference, inference_latency_s=args.inference_latency,
                          store=args.store or "")
         name = names[j] if names else ("oracle" if spec == "oracle" else Path(spec).name)
+        def progress(t: TrialResult, n: str = name) -> None:
+            print(f"[{n}] trial {t.index}: {t.termination}, progress {t.progress:.2f}", file=sys.stderr)
+
         try:
-            r = evaluate_spec(spec, cfg, name, args.device,
-                              progress=lambda t, n=name: print(f"[{n}] trial {t.index}: {t.termination}, "
-                                                                f"progress {t.progress:.2f}", file=sys.stderr))
+            r = evaluate_spec(spec, cfg, name, args.device, progress=progress)
         except (ValueError, FileNotFoundError, RuntimeError) as e:
             print(f"eval: {spec}: {e}", file=sys.stderr)
             return 2
         results.append(r)
     print(table(results))
-    if args.json:
+    if args.out:
         doc = {"task": args.task, "seed": args.seed, "trials": args.trials, "same_layouts": same_layouts(results),
                "results": [r.to_dict() for r in results]}
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(doc, indent=1))
-        print(f"wrote {args.json}", file=sys.stderr)
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(doc, indent=1))
+        print(f"wrote {args.out}", file=sys.stderr)
     return 0
 
 
@@ -249,7 +264,7 @@ def add_collect(sim_sub: argparse._SubParsersAction) -> None:
     c.add_argument("--task", default="pick_cube", help="pick_cube, sort or occluded (egoguide sim tasks)")
     c.add_argument("--mode", choices=["guided", "unguided"], required=True)
     c.add_argument("--episodes", type=int, required=True)
-    c.add_argument("--out", required=True, help="store folder (created; another run adds a session)")
+    c.add_argument("--out", "-o", required=True, metavar="DIR", help="store folder (created; another run adds a session)")
     c.add_argument("--seed", type=int, default=0, help="the demonstrator's habit and every layout follow it")
     c.add_argument("--partial", type=_prob, nargs="?", const=0.3, default=0.0, metavar="P",
                    help="start this share of episodes mid-task (--partial alone: 0.3)")
@@ -265,6 +280,9 @@ def add_collect(sim_sub: argparse._SubParsersAction) -> None:
     c.add_argument("--encoder-model", default="", help="guided: local model folder for dinov2/clip")
     c.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a filter threshold, e.g. --set min_frames=40 (repeatable)")
+    c.add_argument("--layouts", choices=["habit", "trials"], default="habit",
+                   help="trials: episode i demonstrates `egoguide eval --seed SEED` trial i's layout from the "
+                        "trial's start, for label replay (egoguide eval --policy replay:OUT)")
     c.add_argument("--json", action="store_true", help="print the summary as JSON")
     c.set_defaults(func=cmd_collect)
 
@@ -286,7 +304,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
                         partial=args.partial, image_size=args.size, jpeg_quality=args.jpeg_quality,
                         rate_hz=args.rate, session=args.session, camera_dropouts=args.camera_dropouts,
                         budget_s=args.budget, seconds_per_candidate=args.per_candidate, encoder=args.encoder,
-                        encoder_model=args.encoder_model, filters=filt)
+                        encoder_model=args.encoder_model, filters=filt, layouts=args.layouts)
     if not getattr(args, "verbose", 0):  # one line per episode from us instead of the recorder's log
         logging.getLogger("egoguide.workstation").setLevel(logging.WARNING)
 
@@ -313,7 +331,10 @@ def cmd_collect(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     summary = {"out": str(res.out), "session": res.session, "episodes": len(res.episodes),
-               "accepted": res.accepted, "rejected": res.rejected, "frames": res.frames,
+               "accepted": res.accepted, "rejected": res.rejected, "frames": res.stored_frames,
+               "frames_accepted": sum(e.frames for e in res.episodes if e.status == "accepted"),
+               "frames_streamed": res.frames, "frames_not_recording": res.frames - res.recorded_frames,
+               "frames_dropped": res.recorded_frames - res.stored_frames,
                "seconds": round(res.seconds, 2), "episodes_per_min": round(res.episodes_per_min, 1),
                "success": sum(e.success for e in res.episodes), "partial": sum(e.partial for e in res.episodes)}
     if args.json:
@@ -321,7 +342,13 @@ def cmd_collect(args: argparse.Namespace) -> int:
     else:
         print(f"{summary['episodes']} episodes ({summary['accepted']} accepted, {summary['rejected']} rejected, "
               f"{summary['partial']} partial) in {summary['seconds']:.1f} s, {summary['episodes_per_min']:.0f} "
-              f"episodes/min, into {res.out}\n  see: egoguide dataset stats --store {res.out}")
+              f"episodes/min, into {res.out}\n"
+              f"  {summary['frames']} frames stored ({summary['frames_accepted']} in accepted episodes) of "
+              f"{summary['frames_streamed']} made: {summary['frames_not_recording']} while not recording (candidate "
+              f"starts scored for guidance, the moments between episodes: never stored)"
+              + (f", {summary['frames_dropped']} recorded but not stored (duplicates, or episodes the store kept "
+                 f"nothing of)" if summary['frames_dropped'] else "")
+              + f"\n  see: egoguide dataset stats --store {res.out}")
     return 0 if res.accepted else 1
 
 
@@ -335,4 +362,48 @@ def cmd_ego_calibration(args: argparse.Namespace) -> int:
         return 2
     save_calibration(args.out, ego_calibration(args.ego_setting))
     print(f"wrote {args.out}")
+    return 0
+
+
+def add_pretrain_encoder(sim_sub: argparse._SubParsersAction) -> None:
+    c = sim_sub.add_parser("pretrain-encoder", help="pretrain the policy's frozen vision encoder on labelled random "
+                                                    "scenes that belong to no collection (encoder = \"pretrained\")",
+                           description=_doc("egoguide.sim.pretrain"), formatter_class=argparse.RawDescriptionHelpFormatter)
+    c.add_argument("--out", "-o", required=True, metavar="DIR", help="the encoder folder (train --encoder-path DIR)")
+    c.add_argument("--images", type=int, default=12000, help="scenes to render (default 12000)")
+    c.add_argument("--image-size", type=int, default=64, help="encoder input side; use the same --image-size in train")
+    c.add_argument("--render-size", type=int, default=96, help="render side before crop/resize (collection's --size)")
+    c.add_argument("--tasks", default="pick_cube,sort,occluded")
+    c.add_argument("--steps", type=int, default=3000)
+    c.add_argument("--batch-size", type=int, default=64)
+    c.add_argument("--lr", type=float, default=2e-3)
+    c.add_argument("--channels", default="32,64,128", help="conv stages, one stride-2 stage each")
+    c.add_argument("--keypoints", type=int, default=32)
+    c.add_argument("--seed", type=int, default=0, help="poses, lighting and crops (world seeds are fixed: 2**33 + i)")
+    c.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    c.set_defaults(func=cmd_pretrain_encoder)
+
+
+def cmd_pretrain_encoder(args: argparse.Namespace) -> int:
+    from egoguide.sim.pretrain import PretrainDataConfig, pretrain_encoder
+
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    try:
+        cfg = PretrainDataConfig(images=args.images, image_size=args.image_size, render_size=args.render_size,
+                                 tasks=tuple(t for t in args.tasks.split(",") if t), seed=args.seed)
+        info = pretrain_encoder(args.out, cfg, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                                channels=tuple(int(x) for x in args.channels.split(",")), keypoints=args.keypoints,
+                                log=lambda m: print(m, file=sys.stderr, flush=True))
+    except (ValueError, KeyError) as e:
+        print(f"egoguide sim pretrain-encoder: {e}", file=sys.stderr)
+        return 2
+    r = info["report"]
+    mae = r.get("val_mae", {})
+    show = {k: mae[k] for k in ("cube.x", "cube.y", "cube.z", "cube.u", "width", "held") if k in mae}
+    print(f"encoder {args.out}: {r['train_images']} scenes, render {r['render_cpu_s']} CPU s, training "
+          f"{r['cpu_s']} CPU s, val loss {r.get('val_loss', float('nan')):.3f}; val MAE "
+          + ", ".join(f"{k} {v:.4f}" for k, v in show.items()))
     return 0

@@ -84,6 +84,7 @@ class SimConfig(RobotConfig):
 class SimRobot(Robot):
     name = "sim"
     config_class = SimConfig
+    config: SimConfig
     is_real = False
 
     def __init__(self, config: SimConfig | Mapping[str, Any] | None = None,
@@ -113,7 +114,7 @@ class SimRobot(Robot):
     def _connect(self) -> None:
         from egoguide.sim import World, WorldConfig
 
-        c: SimConfig = self.config  # type: ignore[assignment]
+        c: SimConfig = self.config
         wc = WorldConfig(ego_setting=c.ego_setting, robot_max_linear=c.max_speed_m_s,
                          robot_max_angular=c.max_speed_rad_s, gripper_speed_robot=c.gripper_speed_m_s)
         self.world = World(c.task, seed=c.seed, mode="robot", config=wc)
@@ -129,14 +130,14 @@ class SimRobot(Robot):
     def reset_world(self, seed: int | None = None, **kwargs: Any) -> Any:
         """A new episode of the world (a fresh layout for ``seed``), the arm at home, holding still.
         ``kwargs`` go to ``World.reset`` (layout, start_stage...). Returns the ``WorldState``."""
-        c: SimConfig = self.config  # type: ignore[assignment]
+        c: SimConfig = self.config
         with self.lock:
             home = kwargs.pop("tool_pose", None)
             if home is None and (c.home_position or c.home_orientation):
                 st0 = self.world.reset(seed)
                 p = c.home_position or tuple(st0.tool_pose[:3, 3])
                 q = c.home_orientation or matrix_to_pose(st0.tool_pose).orientation
-                home = pose_to_matrix(Pose(tuple(p), tuple(q)))  # type: ignore[arg-type]
+                home = pose_to_matrix(Pose(tuple(p), tuple(q)))  # type: ignore[arg-type]  # 3 + 4 numbers (config checked)
             if "gripper_width" not in kwargs and c.home_gripper_m >= 0:
                 kwargs["gripper_width"] = c.home_gripper_m
             st = self.world.reset(seed, tool_pose=home, **kwargs)
@@ -159,7 +160,7 @@ class SimRobot(Robot):
             return
         self._t_ns = now
         total = min(total, 1.0)  # a long pause (debugger, suspend) must not integrate for ages
-        n = max(1, math.ceil(total / self.config.max_step_s))  # type: ignore[attr-defined]
+        n = max(1, math.ceil(total / self.config.max_step_s))
         dt = total / n
         before = self.world.tool.copy(), self.world.width
         for _ in range(n):
@@ -173,7 +174,7 @@ class SimRobot(Robot):
             now = self.clock_ns()
             self._advance(now)
             w = self.world
-            if self._link is not None and now - self._link_ns >= 1e9 / self.config.link_hz:  # type: ignore[attr-defined]
+            if self._link is not None and now - self._link_ns >= 1e9 / self.config.link_hz:
                 self._link_ns = now
                 self._link.publish(w.render_state(), now)  # the world as of this state
             return ArmState(t_ns=now, tcp_pose=matrix_to_pose(w.tool), gripper_width_m=float(w.width),
@@ -199,7 +200,7 @@ class SimRobot(Robot):
     def cameras(self) -> dict[str, Any]:
         """RGB images (``<name>_image``, uint8 H×W×3) of the configured cameras and their poses
         (``<name>_pose``, 4×4 in the base frame): ``ego`` is the fixed egocentric camera T^H."""
-        c: SimConfig = self.config  # type: ignore[assignment]
+        c: SimConfig = self.config
         out: dict[str, Any] = {}
         with self.lock:
             self._advance(self.clock_ns())
@@ -215,11 +216,11 @@ class SimRobot(Robot):
 def ego_calibration(ego_setting: int = 1, size: int = 480) -> Any:
     """The simulated rig's egocentric camera as a calibration file would describe it: the world's
     pinhole model and its fixed pose (the sim's robot base frame is the world frame)."""
-    from egoguide.common.camera_model import CameraCalibration, look_at
+    from egoguide.common.camera_model import CameraCalibration, CameraModel, look_at
     from egoguide.sim.world import EGO_SETTINGS, default_head_camera
 
     eye, tgt = EGO_SETTINGS[ego_setting]
-    cam = default_head_camera()
+    cam: CameraModel = default_head_camera()
     if size != cam.width:
         cam = cam.resized(size, size)
     cal = CameraCalibration(camera=cam)

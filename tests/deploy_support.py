@@ -1,31 +1,20 @@
-"""Helpers for tests/test_runner_*.py and tests/test_eval_*.py: a lockstep cell (sim arm + robot bridge on
-LCM memq, simulated clock), a runner on it, and tiny trained policies (base + GERP) built once per run."""
+"""Helpers for tests/workstation/control/test_runner_*.py and tests/sim/test_eval_*.py: a lockstep cell
+(sim arm + robot bridge on LCM memq, simulated clock), a runner on it, and tiny trained policies (base +
+GERP) built once per run."""
 
 from __future__ import annotations
 
-import contextlib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from egoguide.hw.testing import one_thread
 from egoguide.sim.eval import EvalConfig, SimCell
 from egoguide.workstation.control.runner import PolicyRunner, RunnerConfig
 from egoguide.workstation.control.sources import WorldFeed
 
 _CKPTS: dict[str, Path] = {}
-
-
-@contextlib.contextmanager
-def one_thread():
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
 
 
 def tiny_policies(root: Path) -> dict[str, Path]:

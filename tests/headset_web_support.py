@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import socket
 import threading
 import time
 from pathlib import Path
@@ -14,6 +13,7 @@ from typing import Any
 
 from egoguide.edge.config import config_from_dict
 from egoguide.edge.service import EdgeService
+from egoguide.hw.testing import RigPorts, edge_config, wait_until
 from egoguide.protocol import (
     DeviceStatus,
     EdgeFrame,
@@ -33,43 +33,19 @@ BROWSER_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networkin
 CHROMIUM = "/usr/bin/chromium"
 
 
-def free_ports(n: int) -> list[int]:
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
-
-
-def wait_until(pred: Any, timeout: float = 4.0, step: float = 0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return bool(pred())
-
-
 class WebRig:
     """An edge service with [web] on, run by a thread like `egoguide edge run`, and a workstation socket."""
 
     def __init__(self, tmp: Path, key: bytes | None = None, web: dict[str, Any] | None = None,
                  merge: dict[str, Any] | None = None, camera: str = "synthetic://?width=160&height=120&fps=20"):
-        hs, guid, ctrl, wsp = free_ports(4)
+        p = RigPorts.free()
         self.key = key
-        self.cfg = config_from_dict({
-            "edge": {"sender": "edge-web", "status_interval_s": 0.5, "ready_timeout_s": 3.0},
-            "camera": {"device": camera},
-            "encoder": {"device": ""},
-            "headset": {"bind": f"127.0.0.1:{hs}", "exumi_bind": "", "guidance_port": guid},
-            "workstation": {"url": f"udp://127.0.0.1:{wsp}?bind=127.0.0.1:{ctrl}"},
-            "web": {"enabled": True, "bind": "127.0.0.1:0", "tls": "off", "state_dir": str(tmp / "web"),
-                    **(web or {})},
-            "merge": merge or {},
-        })
-        self.ws = open_transport(f"udp://127.0.0.1:{ctrl}?bind=127.0.0.1:{wsp}", key=key, sender="ws", clock="ws")
+        self.cfg = config_from_dict(edge_config(
+            p, camera=camera, exumi=False, edge={"sender": "edge-web", "status_interval_s": 0.5, "ready_timeout_s": 3.0},
+            web={"enabled": True, "bind": "127.0.0.1:0", "tls": "off", "state_dir": str(tmp / "web"), **(web or {})},
+            merge=merge or {}))
+        self.ws = open_transport(f"udp://127.0.0.1:{p.control}?bind=127.0.0.1:{p.workstation}", key=key, sender="ws",
+                                 clock="ws")
         self.edge = EdgeService(self.cfg, key).start()
         self.web = self.edge.web
         self.link = self.edge.headset

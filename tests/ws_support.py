@@ -1,31 +1,20 @@
-"""Helpers for the workstation tests: free ports, a test edge over real UDP, the daemon in a thread or
-as a real subprocess with a notify socket, and a comparison of two stores' episodes."""
+"""Helpers for the workstation tests (and the end-to-end ones that run the daemon): its config, a test
+edge over real UDP, the daemon in a thread or as a real process under a notify socket, and a
+comparison of two stores' episodes. Ports, waiting and processes: ``egoguide.hw.testing``."""
 
 from __future__ import annotations
 
 import hashlib
-import os
-import socket
-import subprocess
-import sys
 import threading
 import time
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
-from egoguide.hw.testing import FRAME_NS
+from egoguide.hw.testing import EGOGUIDE, FRAME_NS, ServiceProcess, wait_until
 from egoguide.protocol.transport import open_transport
 from egoguide.workstation.config import from_dict
 from egoguide.workstation.daemon import WorkstationDaemon
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
 
 
 def ws_config(tmp_path: Path, port: int, session: str = "t", **sections) -> dict:
@@ -38,26 +27,6 @@ def ws_config(tmp_path: Path, port: int, session: str = "t", **sections) -> dict
     for k, v in sections.items():
         d.setdefault(k, {}).update(v)
     return d
-
-
-def write_toml(path: Path, d: dict) -> Path:
-    def val(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, list):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        if isinstance(v, dict):
-            return "{" + ", ".join(f'"{k}" = {val(x)}' for k, x in v.items()) + "}"
-        return repr(v)
-
-    lines = []
-    for sec, body in d.items():
-        lines.append(f"[{sec}]")
-        lines += [f"{k} = {val(v)}" for k, v in body.items()]
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 class EdgeSender:
@@ -97,9 +66,7 @@ def daemon_thread(cfg_dict: dict, consumers=None):
     d.svc.install_signal_handlers = lambda: None  # signals belong to the test runner
     th = threading.Thread(target=d.run, name="daemon", daemon=True)
     th.start()
-    end = time.monotonic() + 10
-    while not d.svc.is_ready and th.is_alive() and time.monotonic() < end:
-        time.sleep(0.02)
+    wait_until(lambda: d.svc.is_ready or not th.is_alive(), 10)
     assert d.svc.is_ready, "daemon did not become ready"
     try:
         yield d
@@ -108,42 +75,10 @@ def daemon_thread(cfg_dict: dict, consumers=None):
         th.join(timeout=20)
 
 
-class NotifySocket:
-    """A fake systemd notify socket: collects what the daemon sends."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.s.bind(str(path))
-        self.s.settimeout(0.1)
-        self.lines: list[str] = []
-
-    def wait_for(self, prefix: str, timeout: float = 15.0) -> str:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            for ln in self.lines:
-                if ln.startswith(prefix):
-                    return ln
-            try:
-                data = self.s.recv(4096)
-            except TimeoutError:
-                continue
-            self.lines += data.decode().split("\n")
-        raise AssertionError(f"no {prefix!r} from the daemon; got {self.lines}")
-
-    def close(self) -> None:
-        self.s.close()
-
-
-def start_daemon_process(config: Path, notify: NotifySocket, log: Path, watchdog_usec: int = 0,
-                         extra: list[str] | None = None) -> subprocess.Popen:
-    env = dict(os.environ, NOTIFY_SOCKET=str(notify.path), PYTHONUNBUFFERED="1")
-    env.pop("WATCHDOG_USEC", None)
-    if watchdog_usec:
-        env["WATCHDOG_USEC"] = str(watchdog_usec)
-    cmd = [sys.executable, "-m", "egoguide.cli.main", "workstation", "run", "--config", str(config), *(extra or [])]
-    with open(log, "ab") as fh:
-        return subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env)
+def daemon_process(config: Path, workdir: Path, name: str = "daemon", watchdog_usec: int = 0) -> ServiceProcess:
+    """``egoguide workstation run --config CONFIG`` as a real process; its log is WORKDIR/NAME.log."""
+    return ServiceProcess(EGOGUIDE + ["workstation", "run", "--config", str(config)], workdir, name,
+                          watchdog_usec=watchdog_usec)
 
 
 def episode_digest(store, row) -> dict:
@@ -159,15 +94,6 @@ def episode_digest(store, row) -> dict:
             "index": ep.index.tolist(), "wrist_pose": ep.wrist_pose.tobytes(), "gripper": ep.gripper_width.tobytes(),
             "missing": ep.missing.tolist(), "jpegs": h.hexdigest(),
         }
-
-
-def wait_until(pred, timeout: float = 10.0, step: float = 0.05) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return pred()
 
 
 FRAME_S = FRAME_NS / 1e9

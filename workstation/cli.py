@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         description="Receive EdgeFrames/DeviceStatus, log the session in LCM format, record "
                                     "episodes per rig, finalise and filter them, answer the edges with "
                                     "RecorderEvents. Stops cleanly on SIGTERM/Ctrl-C.")
-    r.add_argument("--config", "-c", help="workstation.toml (see deploy/workstation.example.toml)")
+    r.add_argument("--config", "-c", metavar="FILE", help="workstation.toml (see deploy/workstation.example.toml)")
     r.add_argument("--state-dir", help="where the store and session logs live (default /var/lib/egoguide, "
                                        "or $STATE_DIRECTORY under systemd)")
     r.add_argument("--store", help="store folder (default <state-dir>/store)")
@@ -36,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--no-session-log", action="store_true", help="do not write the LCM session log")
     r.set_defaults(func=cmd_run)
     c = wsub.add_parser("check-config", help="load a config, report errors, print the resolved settings")
-    c.add_argument("config")
+    c.add_argument("--config", "-c", required=True, metavar="FILE", help="workstation.toml to check")
     c.set_defaults(func=cmd_check_config)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
@@ -49,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     def store_args(q: argparse.ArgumentParser) -> None:
         q.add_argument("--store", help=f"store folder (default: ${ENV_STORE}, the config's, or "
                                        "/var/lib/egoguide/store)")
-        q.add_argument("--config", "-c", help="workstation.toml (for its store and filter thresholds)")
+        q.add_argument("--config", "-c", metavar="FILE", help="workstation.toml (for its store and filter thresholds)")
         q.add_argument("--task", help="only this task")
         q.add_argument("--session", help="only this session")
 
@@ -81,9 +81,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                         description="Export accepted episodes (by default) as a LeRobotDataset v3.0: parquet "
                                     "data, mp4 videos of the wrist and head views, meta/ as LeRobot writes it.")
     store_args(q)
-    q.add_argument("out", help="output folder")
+    q.add_argument("--out", "-o", required=True, metavar="DIR", help="the LeRobotDataset folder to write")
     q.add_argument("--format", default="lerobot", choices=["lerobot"])
     q.add_argument("--include-rejected", action="store_true", help="export rejected episodes too")
+    q.add_argument("--include-fragments", action="store_true",
+                   help="export fragments too (episodes whose start was not recorded; marked egoguide/fragment)")
     q.add_argument("--vcodec", default="auto", help="libsvtav1 (AV1, LeRobot's default), libx264, or auto")
     q.add_argument("--crf", type=int, default=30)
     q.add_argument("--fps", type=int, default=20)
@@ -107,12 +109,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Replay an LCM session log (any part of a rotated session) through the same "
                                    "pipeline as the live daemon, into a store.")
     p.add_argument("session_log")
-    p.add_argument("--config", "-c", help="workstation.toml (store, recorder and filter settings)")
+    p.add_argument("--config", "-c", metavar="FILE", help="workstation.toml (store, recorder and filter settings)")
     p.add_argument("--store", help="store to record into (default: the config's)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--speed", type=float, default=1.0, help="playback speed factor (default 1 = as recorded)")
     g.add_argument("--fast", action="store_true", help="as fast as possible")
-    p.add_argument("--session", help="session name for the episodes (default: from the log's file name)")
+    p.add_argument("--session", help="session name for the episodes (default: the log's own, else its file name)")
+    p.add_argument("--ignore-log-settings", action="store_true",
+                   help="use the config's recorder settings, filters and tool calibration, not the ones the log "
+                        "records (default: the session as it was: scene, operator, guided per episode, filters "
+                        "unless --config is given, the tool calibration unless the config names one)")
     p.set_defaults(func=cmd_replay)
 
 
@@ -227,10 +233,11 @@ def cmd_list(args: argparse.Namespace) -> int:
         return 0
     for r in rows:
         flags = "".join(c for c, on in (("P", r.partial), ("G", r.guided), ("I", r.interrupted),
-                                        ("R", r.recovered)) if on) or "-"
+                                        ("R", r.recovered), ("F", r.fragment)) if on) or "-"
         why = ",".join(r.reason_codes)
         print(f"{r.id:40s} {r.status:9s} {flags:4s} {r.frames:6d} fr {r.duration_s:7.2f} s  {r.task!r:24s} {why}")
-    print(f"{len(rows)} episode(s)  (flags: P partial, G guided, I interrupted, R recovered)")
+    print(f"{len(rows)} episode(s)  (flags: P partial, G guided, I interrupted, R recovered, "
+          "F fragment: its start was not recorded)")
     return 0
 
 
@@ -301,7 +308,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     if not rows:
         print("nothing to export (no accepted episodes match)", file=sys.stderr)
         return 1
-    cfg = ExportConfig(fps=args.fps, vcodec=args.vcodec, crf=args.crf, robot_type=args.robot_type)
+    cfg = ExportConfig(fps=args.fps, vcodec=args.vcodec, crf=args.crf, robot_type=args.robot_type,
+                       include_fragments=args.include_fragments)
     try:
         res = export_lerobot(store, args.out, rows, cfg, overwrite=args.overwrite,
                              progress=_progress(len(rows), "exporting"))
@@ -310,6 +318,9 @@ def cmd_export(args: argparse.Namespace) -> int:
         return 1
     print(f"wrote {res.root}: LeRobotDataset v3.0, {res.episodes} episodes, {res.frames} frames, "
           f"{len(res.tasks)} task(s), video {res.vcodec}, in {res.seconds:.1f} s")
+    if res.fragments_left_out:
+        print(f"left out {len(res.fragments_left_out)} fragment(s) (start not recorded; --include-fragments "
+              "takes them)", file=sys.stderr)
     return 0
 
 
@@ -337,12 +348,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.store:
         cfg = replace(cfg, store_dir=args.store)
     try:
-        res = replay(args.session_log, cfg, speed=args.speed, fast=args.fast, session=args.session)
+        res = replay(args.session_log, cfg, speed=args.speed, fast=args.fast, session=args.session,
+                     use_log_settings=not args.ignore_log_settings, filters_from_log=not args.config)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     print(f"replayed {res.events} events ({res.bad} bad) from {len(res.files)} file(s), "
-          f"{res.log_span_s:.1f} s of log in {res.wall_s:.1f} s, into {cfg.store_path}")
+          f"{res.log_span_s:.1f} s of log in {res.wall_s:.1f} s, into {cfg.store_path} "
+          f"({'the session as the log records it' if res.settings == 'log' else 'the config settings'})")
     from egoguide.workstation.store import Store
 
     store = Store(cfg.store_path, readonly=True)

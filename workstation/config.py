@@ -1,22 +1,26 @@
 """The workstation daemon's configuration (TOML; see deploy/workstation.example.toml).
 
-Every table maps onto a dataclass; unknown keys are refused with the list of known ones, so a typo
-in a threshold name is an error at start-up, not a silently ignored setting.
+Every table maps onto a dataclass, read by the common loader (``egoguide.common.config``): unknown keys
+are refused with the list of known ones and values are type-checked, so a typo in a threshold name is an
+error at start-up, not a silently ignored setting.
 """
 
 from __future__ import annotations
 
-import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from egoguide.common.config import ConfigError, file_fields, read_toml
+from egoguide.common.config import from_dict as config_from_dict
 from egoguide.workstation.dashboard.config import DashboardConfig
 from egoguide.workstation.filters import FilterConfig
-from egoguide.workstation.recorder import RecorderConfig, RigInfo
+from egoguide.workstation.recorder import RecorderConfig
 from egoguide.workstation.store import StoreConfig
 
 DEFAULT_STATE_DIR = "/var/lib/egoguide"
+# the WorkstationConfig fields that are tables of their own, not keys of [workstation]
+_TABLES = ("ingest", "session_log", "recorder", "store", "filters", "consumers", "dashboard")
 
 
 @dataclass
@@ -34,6 +38,11 @@ class IngestConfig:
     channel_prefix: str = ""
     clock_sync: bool = True  # measure each edge's clock offset (NTP-style) for latency figures
     tasks: list[str] = field(default_factory=list)  # offered to the headset (TaskList), if any
+    # handeye.json (egoguide calibrate handeye: T_controller_tool): EdgeFrame.wrist_pose is the Quest
+    # controller's pose; with a file it becomes the tool point at ingest (workstation/toolpoint.py).
+    # "" = none: the stored wrist pose is the controller's. Per sender id in tool_calibrations.
+    tool_calibration: str = ""
+    tool_calibrations: dict[str, str] = field(default_factory=dict)
 
 
 @dataclass
@@ -58,6 +67,15 @@ class WorkstationConfig:
     consumers: list[dict[str, Any]] = field(default_factory=list)  # [{factory = "mod:fn", options = {}}]
     dashboard: DashboardConfig = field(default_factory=DashboardConfig)  # the web page (workstation/dashboard)
 
+    def validate(self) -> None:
+        if self.session_log.max_file_mb <= 0:
+            raise ValueError("session_log.max_file_mb must be > 0")
+        if self.recorder.silence_timeout_s <= 0:
+            raise ValueError("recorder.silence_timeout_s must be > 0")
+        for i, c in enumerate(self.consumers):
+            if not isinstance(c.get("factory"), str):
+                raise ValueError(f"[[consumers]] entry {i} needs a factory = \"module:callable\"")
+
     @property
     def store_path(self) -> Path:
         return Path(self.store_dir or Path(self.state_dir) / "store")
@@ -67,57 +85,23 @@ class WorkstationConfig:
         return Path(self.session_log.dir or Path(self.state_dir) / "sessions")
 
 
-def _build(cls: type, d: dict[str, Any], where: str) -> Any:
-    if not isinstance(d, dict):
-        raise ValueError(f"[{where}] must be a table")
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(d) - known)
-    if unknown:
-        raise ValueError(f"unknown setting(s) in [{where}]: {', '.join(unknown)} (known: {', '.join(sorted(known))})")
-    return cls(**d)
-
-
-def from_dict(d: dict[str, Any]) -> WorkstationConfig:
+def from_dict(d: dict[str, Any], file: str = "") -> WorkstationConfig:
+    """A ``WorkstationConfig`` from the tables of a workstation config (``file``: where they came from, for
+    messages). The top-level keys may also be written in a ``[workstation]`` table."""
     d = dict(d)
-    sub: dict[str, Any] = {}
-    if "ingest" in d:
-        sub["ingest"] = _build(IngestConfig, d.pop("ingest"), "ingest")
-    if "session_log" in d:
-        sub["session_log"] = _build(SessionLogConfig, d.pop("session_log"), "session_log")
-    if "store" in d:
-        sub["store"] = _build(StoreConfig, d.pop("store"), "store")
-    if "filters" in d:
-        sub["filters"] = FilterConfig.from_dict(d.pop("filters"))
-    if "recorder" in d:
-        r = dict(d.pop("recorder"))
-        rigs = {k: _build(RigInfo, v, f"recorder.rigs.{k}") for k, v in r.pop("rigs", {}).items()}
-        if "guided" in r and r["guided"] == "auto":
-            r["guided"] = None
-        sub["recorder"] = _build(RecorderConfig, {**r, "rigs": rigs}, "recorder")
-    if "dashboard" in d:
-        sub["dashboard"] = _build(DashboardConfig, d.pop("dashboard"), "dashboard")
-    if "consumers" in d:
-        cons = d.pop("consumers")
-        if not isinstance(cons, list) or not all(isinstance(c, dict) and "factory" in c for c in cons):
-            raise ValueError("[[consumers]] entries need a factory = \"module:callable\"")
-        sub["consumers"] = cons
     ws = d.pop("workstation", {})
-    cfg = _build(WorkstationConfig, {**ws, **d, **sub}, "workstation")
-    if cfg.session_log.max_file_mb <= 0:
-        raise ValueError("session_log.max_file_mb must be > 0")
-    if cfg.recorder.silence_timeout_s <= 0:
-        raise ValueError("recorder.silence_timeout_s must be > 0")
-    return cfg
+    if not isinstance(ws, dict):
+        raise ConfigError(f"{file + ': ' if file else ''}[workstation] must be a table", file=file, key="workstation")
+    own = {f.name for f in file_fields(WorkstationConfig) if f.name not in _TABLES}
+    for k in ws:
+        if k not in own:
+            raise ConfigError(f"{file + ': ' if file else ''}[workstation] unknown key {k!r} "
+                              f"(known: {', '.join(sorted(own))})", file=file, key=f"workstation.{k}")
+    recorder = d.get("recorder")
+    if isinstance(recorder, dict) and recorder.get("guided") == "auto":
+        d["recorder"] = {**recorder, "guided": None}  # "auto": guided when a consumer says it is guiding
+    return config_from_dict(WorkstationConfig, {**ws, **d}, file=file, error=ConfigError)
 
 
 def load(path: str | Path) -> WorkstationConfig:
-    p = Path(path)
-    try:
-        with open(p, "rb") as fh:
-            data = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{p}: {e}") from None
-    try:
-        return from_dict(data)
-    except (ValueError, TypeError) as e:
-        raise ValueError(f"{p}: {e}") from None
+    return from_dict(read_toml(path, ConfigError), str(path))

@@ -47,6 +47,7 @@ class FrameConsumer(abc.ABC):
     """A service fed from the ingest path. Implement ``offer_frame`` without blocking."""
 
     name: str = "consumer"
+    ctx: ConsumerContext | None  # set by start (a consumer may also run without one)
 
     def start(self, ctx: ConsumerContext) -> None:
         """Called once before the first frame."""

@@ -80,6 +80,12 @@ class FilterConfig:
             raise ValueError(f"unknown filter settings: {', '.join(sorted(unknown))} "
                              f"(known: {', '.join(sorted(known))})")
         cfg = cls(**d)
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        """What the field types cannot say (the config loader runs it too)."""
+        cfg = self
         bad = [m for m in [*cfg.required, *cfg.missing_fraction] if m not in MODALITIES]
         if bad:
             raise ValueError(f"unknown required modalities {bad}; known: {sorted(MODALITIES)}")
@@ -90,7 +96,6 @@ class FilterConfig:
             raise ValueError("image_reduce must be 1, 2, 4 or 8")
         if cfg.image_stride < 1:
             raise ValueError("image_stride must be >= 1")
-        return cfg
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -143,7 +148,7 @@ class ImageMetrics:
             arrays[f"{v}_decodable"] = self.decodable[v]
         tmp = path.with_name(path.name + ".tmp")
         with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
+            np.savez(fh, **arrays)  # type: ignore[arg-type]  # numpy's stub matches **arrays to allow_pickle too
         os.replace(tmp, path)
 
     @classmethod
@@ -384,18 +389,18 @@ def evaluate(ep: Episode, cfg: FilterConfig | None = None, metrics: ImageMetrics
         ok = np.isfinite(pose).all(axis=1)
         pair = ok[1:] & ok[:-1]
         dt = np.maximum(np.diff(t) / 1e9, cfg.min_dt_s)
-        v = np.linalg.norm(np.diff(pose[:, :3], axis=0), axis=1) / dt
+        speed = np.linalg.norm(np.diff(pose[:, :3], axis=0), axis=1) / dt
         q0, q1 = pose[:-1, 3:], pose[1:, 3:]
         w = np.zeros(n - 1)
         if pair.any():
             w[pair] = quat_angle(q0[pair], q1[pair]) / dt[pair]
-        v = np.where(pair, v, 0.0)
-        jump = (v > lim_v) | (w > lim_w)
-        summary[f"{name}_max_speed_mps"] = round(float(v.max()), 4)
+        speed = np.where(pair, speed, 0.0)
+        jump = (speed > lim_v) | (w > lim_w)
+        summary[f"{name}_max_speed_mps"] = round(float(speed.max()), 4)
         summary[f"{name}_max_angular_speed_rps"] = round(float(w.max()), 4)
         if int(jump.sum()) > cfg.max_jumps:
             frames, count = _listed(np.concatenate([[False], jump]))
-            reasons.append(Reason(f"{name}_jump", f"{count} implausible {name} jumps: up to {v.max():.2f} m/s "
+            reasons.append(Reason(f"{name}_jump", f"{count} implausible {name} jumps: up to {speed.max():.2f} m/s "
                                                   f"(limit {lim_v:g}) and {w.max():.2f} rad/s (limit {lim_w:g})",
                                   frames, count))
 

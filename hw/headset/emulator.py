@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, TextIO, cast
 
 from egoguide.hw.headset.trajectory import Trajectory
 from egoguide.protocol import (
@@ -42,6 +42,7 @@ from egoguide.protocol import (
 )
 from egoguide.protocol.channels import EXUMI_PORT, HEADSET_GUIDANCE_PORT, HEADSET_PORT
 from egoguide.protocol.transport import open_transport
+from egoguide.protocol.transport.udp import UdpTransport
 
 log = logging.getLogger(__name__)
 
@@ -121,8 +122,9 @@ class HeadsetEmulator:
         self.on_message = on_message
         self.rng = random.Random(cfg.seed)
         self.traj = Trajectory(cfg.seed)
-        self.transport = open_transport(f"udp://{cfg.edge[0]}:{cfg.edge[1]}?bind={cfg.bind[0]}:{cfg.bind[1]}",
-                                        key=cfg.key, sender=cfg.sender, clock="headset")
+        self.transport = cast(UdpTransport, open_transport(  # udp:// opens a UdpTransport
+            f"udp://{cfg.edge[0]}:{cfg.edge[1]}?bind={cfg.bind[0]}:{cfg.bind[1]}",
+            key=cfg.key, sender=cfg.sender, clock="headset"))
         self._exumi_dest = (cfg.edge[0], cfg.exumi_port)
         now = time.monotonic_ns()
         self.clock = HeadsetClock(now, int(cfg.offset_ms * 1e6), cfg.skew_ppm)

@@ -40,12 +40,12 @@ def robot_class(name: str) -> type[Robot]:
         module, cls = BACKENDS[name]
     except KeyError:
         raise RobotConfigError(f"unknown robot {name!r}; known: {', '.join(BACKENDS)}") from None
-    return getattr(importlib.import_module(module), cls)  # type: ignore[no-any-return]
+    return getattr(importlib.import_module(module), cls)
 
 
 def make_config(name: str, values: Mapping[str, Any] | None = None) -> RobotConfig:
     """The typed, validated config of backend ``name`` from a mapping (e.g. a ``[robot.NAME]`` table)."""
-    return config_from_dict(robot_class(name).config_class, values, f"robot.{name}")  # type: ignore[no-any-return]
+    return config_from_dict(robot_class(name).config_class, values, f"robot.{name}")
 
 
 def make_robot(name: str, config: RobotConfig | Mapping[str, Any] | None = None, **kwargs: Any) -> Robot:

@@ -12,17 +12,15 @@ Times are the bridge's monotonic clock in nanoseconds (``time.monotonic_ns``).
 from __future__ import annotations
 
 import abc
-import dataclasses
 import math
 import time
-import types
-import typing
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
+from egoguide.common.config import ConfigError, from_dict
 from egoguide.common.geometry import pose_to_matrix
 from egoguide.hw.robot.convert import PoseLike, as_pose
 from egoguide.protocol.types import Pose
@@ -32,7 +30,7 @@ class RobotError(RuntimeError):
     """The robot (or its SDK) failed or refused: not connected, faulted, a vendor call raised."""
 
 
-class RobotConfigError(ValueError):
+class RobotConfigError(ConfigError):
     """A robot configuration is invalid. The message names the field and what is allowed."""
 
 
@@ -76,65 +74,14 @@ def check_range(name: str, value: float, lo: float, hi: float, unit: str = "") -
         raise RobotConfigError(f"{name} must be within {lo:g}..{hi:g}{(' ' + unit) if unit else ''}, not {value!r}")
 
 
-def _coerce(name: str, tp: Any, value: Any) -> Any:
-    """Turn a TOML value into the field's declared type, or raise RobotConfigError."""
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _coerce(name, a, value)
-            except RobotConfigError as e:
-                errors.append(str(e))
-        raise RobotConfigError(errors[0] if errors else f"{name}: bad value {value!r}")
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise RobotConfigError(f"{name} must be a number, not {value!r}")
-        return float(value)
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise RobotConfigError(f"{name} must be an integer, not {value!r}")
-        return value
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise RobotConfigError(f"{name} must be true or false, not {value!r}")
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise RobotConfigError(f"{name} must be a string, not {value!r}")
-        return value
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, list | tuple):
-            raise RobotConfigError(f"{name} must be a list, not {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(f"{name}[{i}]", args[0], v) for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise RobotConfigError(f"{name} must have {len(args)} entries, not {len(value)}")
-        return tuple(_coerce(f"{name}[{i}]", a, v) for i, (a, v) in enumerate(zip(args, value, strict=True)))
-    return value
+C = TypeVar("C")
 
 
-def config_from_dict(cls: type, values: Mapping[str, Any] | None, section: str = "") -> Any:
-    """Build config dataclass ``cls`` from a mapping (a TOML table): unknown keys and wrong types are
-    errors that name the key, so a typo in ``robot-bridge.toml`` never silently falls back to a default."""
-    values = dict(values or {})
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    where = f"[{section}] " if section else ""
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise RobotConfigError(f"{where}unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
-    kwargs = {k: _coerce(f"{where}{k}", hints[k], v) for k, v in values.items()}
-    cfg = cls(**kwargs)
-    if hasattr(cfg, "validate"):
-        cfg.validate()
-    return cfg
+def config_from_dict(cls: type[C], values: Mapping[str, Any] | None, section: str = "", file: str = "") -> C:
+    """Build config dataclass ``cls`` from a mapping (a TOML table) through the common loader: unknown
+    keys and wrong types are errors that name the key, so a typo in ``robot-bridge.toml`` never silently
+    falls back to a default; the config's ``validate`` runs."""
+    return from_dict(cls, values, table=section, file=file, error=RobotConfigError)
 
 
 class Robot(abc.ABC):
@@ -144,6 +91,7 @@ class Robot(abc.ABC):
     config_class: ClassVar[type[RobotConfig]] = RobotConfig
     #: True for physical hardware: the bridge refuses to drive it without an authentication key.
     is_real: ClassVar[bool] = True
+    config: RobotConfig  # a subclass narrows it to its config_class
 
     @classmethod
     def runner_defaults(cls, link: str, image_size: int, fps: float) -> dict[str, Any]:

@@ -105,6 +105,7 @@ def load_sdk() -> Any:
 class FlexivRobot(Robot):
     name = "flexiv"
     config_class = FlexivConfig
+    config: FlexivConfig
     is_real = True
 
     def __init__(self, config: FlexivConfig | Mapping[str, Any] | None = None,
@@ -126,7 +127,7 @@ class FlexivRobot(Robot):
 
     # --- lifecycle ------------------------------------------------------------------------------
     def _connect(self) -> None:
-        cfg: FlexivConfig = self.config  # type: ignore[assignment]
+        cfg: FlexivConfig = self.config
         sdk = self.sdk = self._sdk if self._sdk is not None else load_sdk()
         self.api = 2 if hasattr(sdk, "JointGroup") else 1
         self.version = _version(getattr(sdk, "__version__", ""))
@@ -194,7 +195,7 @@ class FlexivRobot(Robot):
 
     # --- streaming ------------------------------------------------------------------------------
     def _send_target(self, pose: Pose, gripper_width_m: float, t_ns: int) -> None:
-        cfg: FlexivConfig = self.config  # type: ignore[assignment]
+        cfg: FlexivConfig = self.config
         robot, sdk = self.robot, self.sdk
         if robot.fault():
             self.streaming = False
@@ -220,7 +221,7 @@ class FlexivRobot(Robot):
     def _gripper_move(self, width: float) -> None:
         if self.gripper is None:
             return
-        cfg: FlexivConfig = self.config  # type: ignore[assignment]
+        cfg: FlexivConfig = self.config
         w = min(max(width, cfg.gripper_min_m), cfg.gripper_max_m)
         now = self.clock_ns()
         if self._g_sent is not None and abs(w - self._g_sent) <= cfg.gripper_deadband_m:

@@ -104,6 +104,7 @@ def load_sdk() -> Any:
 class URRobot(Robot):
     name = "ur"
     config_class = URConfig
+    config: URConfig
     is_real = True
 
     def __init__(self, config: URConfig | Mapping[str, Any] | None = None,
@@ -120,7 +121,7 @@ class URRobot(Robot):
         self._g_read_t = -1 << 62
 
     def _connect(self) -> None:
-        cfg: URConfig = self.config  # type: ignore[assignment]
+        cfg: URConfig = self.config
         sdk = self._sdk if self._sdk is not None else load_sdk()
         try:
             self.ctrl = sdk.RTDEControlInterface(cfg.host, cfg.rtde_frequency)
@@ -152,7 +153,7 @@ class URRobot(Robot):
     def _disconnect(self) -> None:
         try:
             if self.ctrl is not None:
-                self.ctrl.servoStop(self.config.stop_deceleration)  # type: ignore[attr-defined]
+                self.ctrl.servoStop(self.config.stop_deceleration)
                 self.ctrl.stopScript()
                 self.ctrl.disconnect()
             if self.recv is not None:
@@ -164,7 +165,7 @@ class URRobot(Robot):
             self.streaming = False
 
     def _send_target(self, pose: Pose, gripper_width_m: float, t_ns: int) -> None:
-        cfg: URConfig = self.config  # type: ignore[assignment]
+        cfg: URConfig = self.config
         dt = 1.0 / cfg.control_hz
         try:
             ok = self.ctrl.servoL(pose_to_ur(pose), cfg.servo_speed, cfg.servo_acceleration, dt,
@@ -179,7 +180,7 @@ class URRobot(Robot):
     def _gripper_move(self, width: float) -> None:
         if self.gripper is None:
             return
-        cfg: URConfig = self.config  # type: ignore[assignment]
+        cfg: URConfig = self.config
         w = min(max(width, cfg.gripper_min_m), cfg.gripper_max_m)
         now = self.clock_ns()
         if self._g_sent is not None and abs(w - self._g_sent) <= cfg.gripper_deadband_m:
@@ -194,14 +195,14 @@ class URRobot(Robot):
 
     def _stop(self) -> None:
         try:
-            self.ctrl.servoStop(self.config.stop_deceleration)  # type: ignore[attr-defined]
+            self.ctrl.servoStop(self.config.stop_deceleration)
         except Exception as e:
             raise RobotError(f"ur: servoStop failed: {e}") from e
         finally:
             self.streaming = False
 
     def _get_state(self) -> ArmState:
-        cfg: URConfig = self.config  # type: ignore[assignment]
+        cfg: URConfig = self.config
         try:
             pose = ur_to_pose(self.recv.getActualTCPPose())
             joints = tuple(float(x) for x in self.recv.getActualQ())

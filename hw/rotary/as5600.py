@@ -120,7 +120,7 @@ def open_as5600(u: DeviceURL) -> AS5600:
             import smbus2
         except ImportError as e:
             raise BackendUnavailable(f"as5600:// needs smbus2 (pip install smbus2): {e}") from None
-        return smbus2.SMBus(bus_no)  # type: ignore[no-any-return]
+        return smbus2.SMBus(bus_no)
 
     return AS5600(factory, addr, agc, u.text)
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 from egoguide.common.registry import BackendUnavailable, DeviceURL
 from egoguide.hw.rotary.base import MagnetStatus, RotaryError, RotaryReading, RotarySensor
@@ -32,7 +32,7 @@ class CanLayout:
     extended: bool = False
     offset: int = 0
     size: int = 2
-    endian: str = "big"
+    endian: Literal["big", "little"] = "big"
     bits: int = 12
     seq: int = -1
     status: int = -1
@@ -49,7 +49,7 @@ class CanLayout:
     def pack(self, raw: int, seq: int = 0, status: int = int(MagnetStatus.DETECTED)) -> bytes:
         """The frame data an encoder with this layout sends (emulators and tests use it)."""
         data = bytearray(self.min_dlc)
-        data[self.offset:self.offset + self.size] = (raw % self.counts).to_bytes(self.size, self.endian)  # type: ignore[arg-type]
+        data[self.offset:self.offset + self.size] = (raw % self.counts).to_bytes(self.size, self.endian)
         if self.seq >= 0:
             data[self.seq] = seq & 0xFF
         if self.status >= 0:
@@ -59,7 +59,7 @@ class CanLayout:
     def unpack(self, data: bytes) -> tuple[int, int | None, int]:
         if len(data) < self.min_dlc:
             raise RotaryError(f"CAN frame of {len(data)} bytes, layout needs {self.min_dlc}", code="length")
-        raw = int.from_bytes(data[self.offset:self.offset + self.size], self.endian) & (self.counts - 1)  # type: ignore[arg-type]
+        raw = int.from_bytes(data[self.offset:self.offset + self.size], self.endian) & (self.counts - 1)
         seq = data[self.seq] if self.seq >= 0 else None
         status = data[self.status] if self.status >= 0 else int(MagnetStatus.DETECTED)
         return raw, seq, status
@@ -72,10 +72,10 @@ class CanLayout:
             extended=ext,
             offset=u.get_int("offset", 0, 0, 63) or 0,
             size=u.get_int("size", 2, 1, 4) or 2,
-            endian=u.get_choice("endian", ("big", "little"), "big"),
+            endian="little" if u.get_choice("endian", ("big", "little"), "big") == "little" else "big",
             bits=u.get_int("bits", 12, 1, 32) or 12,
-            seq=u.get_int("seq", -1, -1, 63) if u.has("seq") else -1,  # type: ignore[arg-type]
-            status=u.get_int("status", -1, -1, 63) if u.has("status") else -1,  # type: ignore[arg-type]
+            seq=u.get_int("seq", -1, -1, 63) if u.has("seq") else -1,
+            status=u.get_int("status", -1, -1, 63) if u.has("status") else -1,
             dlc=u.get_int("dlc", 0, 0, 64) or 0,
         )
         if lay.bits > 8 * lay.size:

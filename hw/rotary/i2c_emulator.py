@@ -96,8 +96,6 @@ class _BusHandle:
             raise OSError(errno.EBADF, "Bad file descriptor")
         return self.bus._device(i2c_addr).read(register, length)
 
-    def write_i2c_block_data(self, i2c_addr: int, register: int, data: list[int]) -> None:
-        self.bus._device(i2c_addr).write(register, data)
 
     def close(self) -> None:
         self.closed = True

@@ -150,11 +150,6 @@ class RotarySampler:
             self.samples += 1
             self.last_reading = r
 
-    # -- queries --------------------------------------------------------------------------------------
-    def set_calibration(self, cal: GripperCalibration | None) -> None:
-        if cal is not None and cal.counts != self.sensor.counts:
-            raise ValueError(f"calibration is for {cal.counts} counts, sensor has {self.sensor.counts}")
-        self.calibration = cal
 
     def angle_at(self, t_ns: int) -> tuple[float, int] | None:
         """Unwrapped angle (counts, continuous) at ``t_ns`` and the distance to the nearest reading."""

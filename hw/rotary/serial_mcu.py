@@ -27,9 +27,13 @@ import collections
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from egoguide.common.registry import BackendUnavailable, DeviceURL
 from egoguide.hw.rotary.base import AS5600_COUNTS, MagnetStatus, RotaryError, RotaryReading, RotarySensor
+
+if TYPE_CHECKING:
+    import serial
 
 MAX_LINE = 48
 SEQ_MODULUS = 65536
@@ -130,7 +134,7 @@ class SerialRotary(RotarySensor):
         self.latency_ns = latency_ns  # USB-serial delivery latency to subtract from the receive time
         self.url = url
         self.parser = FrameParser(counts)
-        self._ser = None
+        self._ser: serial.Serial | None = None
         self._pending: collections.deque[tuple[int, Frame | RotaryError]] = collections.deque()
 
     def open(self) -> None:
@@ -160,6 +164,7 @@ class SerialRotary(RotarySensor):
             left = deadline - time.monotonic()
             if left <= 0:
                 raise RotaryError(f"serial: no frame from {self.port} for {timeout:.2f} s", code="timeout")
+            assert self._ser is not None  # open() set it or raised
             try:
                 self._ser.timeout = min(left, 0.05)
                 data = self._ser.read(max(1, min(self._ser.in_waiting, 4096)))

@@ -50,7 +50,8 @@ def open_transport(
         need = _NEEDS.get(module, str(e))
         raise TransportError(f"{scheme}:// needs {need}: {e}") from None
     factory = getattr(mod, func)
-    return factory(url, key=key, sender=sender, clock=clock, limits=limits, **opts)
+    transport: Transport = factory(url, key=key, sender=sender, clock=clock, limits=limits, **opts)
+    return transport
 
 
 __all__ = ["BACKENDS", "open_transport", "Transport", "TransportStats", "Received", "TransportError"]

@@ -145,7 +145,7 @@ def test_cli_handeye_on_rendered_views_writes_the_controller_to_tool_transform(t
     cam_to_tool = make_T(np.eye(3), np.array([0.0, 0.03, 0.16]))
     out = tmp_path / "handeye.json"
     rc = main(["calibrate", "handeye", "--intrinsics", str(tmp_path / "wrist.json"), "--frames", str(tmp_path / "rec"),
-               "--board", str(board), "--camera-to-tool", "0,0.03,0.16", "--output", str(out)])
+               "--board", str(board), "--camera-to-tool", "0,0.03,0.16", "--out", str(out)])
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "14 usable views" in text and "<- chosen" in text and "T_controller_tool" in text
@@ -166,7 +166,7 @@ def test_cli_ego_camera_writes_the_camera_pose_in_the_base_frame(tmp_path, rng, 
     save_calibration(tmp_path / "ego.json", CameraCalibration(EGO, name="ego"))
     out = tmp_path / "ego_extrinsics.json"
     rc = main(["calibrate", "ego-camera", "--intrinsics", str(tmp_path / "ego.json"), "--frames",
-               str(tmp_path / "rec"), "--board", str(board), "--output", str(out)])
+               str(tmp_path / "rec"), "--board", str(board), "--out", str(out)])
     text = capsys.readouterr().out
     assert rc == 0, text
     cal = load_calibration(out)
@@ -180,7 +180,7 @@ def test_cli_refuses_a_checkerboard_for_extrinsics(tmp_path, capsys):
     save_calibration(tmp_path / "w.json", CameraCalibration(WRIST))
     (tmp_path / "rec").mkdir()
     rc = main(["calibrate", "handeye", "--intrinsics", str(tmp_path / "w.json"), "--frames", str(tmp_path / "rec"),
-               "--board", "checkerboard:9x6:25", "--output", str(tmp_path / "o.json")])
+               "--board", "checkerboard:9x6:25", "--out", str(tmp_path / "o.json")])
     assert rc == 2 and "ChArUco" in capsys.readouterr().out
 
 
@@ -253,7 +253,7 @@ def test_cli_ego_camera_live_capture_with_the_simulated_robot(tmp_path, rng, cap
 
     asked: list[str] = []
     save_calibration(tmp_path / "ego.json", CameraCalibration(EGO, name="ego"))
-    args = Namespace(intrinsics=str(tmp_path / "ego.json"), board=str(board), output=str(tmp_path / "out.json"),
+    args = Namespace(intrinsics=str(tmp_path / "ego.json"), board=str(board), out=str(tmp_path / "out.json"),
                      robot=None, robot_config=None, camera=None, poses=len(targets), max_views=60,
                      max_view_rms=1.5, save=None, frames=None, log=None, listen=None, still_deg_s=1e9,
                      still_m_s=1e9)

@@ -123,7 +123,7 @@ def test_cli_images_folder_writes_the_file_the_edge_loads_and_exports(tmp_path, 
         cv2.imwrite(str(d / n), img)
     cv2.imwrite(str(d / "zz_blank.png"), np.full((H, W), 120, np.uint8))  # no board: reported, skipped
     out = tmp_path / "wrist.json"
-    rc = main(["calibrate", "fisheye", "--images", str(d), "--output", str(out), "--board", str(BOARD),
+    rc = main(["calibrate", "fisheye", "--images", str(d), "--out", str(out), "--board", str(BOARD),
                "--export-umi", str(tmp_path / "umi.json"), "--export-opencv", str(tmp_path / "cv.yml")])
     text = capsys.readouterr().out
     assert rc == 0, text
@@ -148,7 +148,7 @@ def test_cli_live_camera_collects_distinct_views_with_coverage_feedback(tmp_path
     vw.release()
     out = tmp_path / "live.json"
     rc = main(["calibrate", "fisheye", "--camera", f"video://{path}?fps=60&loop=0", "--views", str(len(rendered)),
-               "--timeout", "20", "--output", str(out), "--save", str(tmp_path / "kept")])
+               "--timeout", "20", "--out", str(out), "--save", str(tmp_path / "kept")])
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "new image region" in text and "coverage:" in text
@@ -181,11 +181,11 @@ def test_import_umi_intrinsics(tmp_path, capsys):
     assert import_umi(p, aspect="umi").camera.K[1, 1] == f  # as UMI's own parser reads it
     assert to_umi_dict(cal)["intrinsics"]["aspect_ratio"] == pytest.approx(1.0029788958491257)
     out = tmp_path / "wrist.json"
-    assert main(["calibrate", "fisheye", "--import", str(p), "--output", str(out)]) == 0
+    assert main(["calibrate", "fisheye", "--import", str(p), "--out", str(out)]) == 0
     assert np.allclose(load_calibration(out).camera.K, cal.camera.K)
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({**UMI_GOPRO, "intrinsic_type": "PINHOLE_RADIAL_TANGENTIAL"}))
-    assert main(["calibrate", "fisheye", "--import", str(bad), "--output", str(tmp_path / "x.json")]) == 1
+    assert main(["calibrate", "fisheye", "--import", str(bad), "--out", str(tmp_path / "x.json")]) == 1
     assert "only FISHEYE" in capsys.readouterr().out
     with pytest.raises(CalibrationError, match="focal_length"):
         import_umi(_write(tmp_path / "nof.json", {**UMI_GOPRO, "intrinsics": {"aspect_ratio": 1}}))

@@ -34,6 +34,7 @@ from egoguide.calibration.synthetic import BoardRenderer, pose_from, rig_motion,
 from egoguide.cli.main import main
 from egoguide.common.camera_model import CalibrationError, CameraCalibration, FisheyeCamera, save_calibration
 from egoguide.common.geometry import matrix_to_quat
+from egoguide.hw.testing import RigPorts, edge_config, free_udp_port
 from egoguide.protocol.clocksync import TimeSyncServer
 from egoguide.protocol.transport import open_transport
 
@@ -125,7 +126,7 @@ def test_cli_writes_the_latency_file_the_edge_loads(tmp_path, late, capsys):
     save_calibration(tmp_path / "wrist.json", CameraCalibration(CAM, name="wrist"))
     out = tmp_path / "latency.json"
     rc = main(["calibrate", "latency", "--frames", str(tmp_path / "swing"), "--intrinsics",
-               str(tmp_path / "wrist.json"), "--output", str(out)])
+               str(tmp_path / "wrist.json"), "--out", str(out)])
     text = capsys.readouterr().out
     assert rc == 0, text
     cal = load_latency(out)
@@ -134,7 +135,7 @@ def test_cli_writes_the_latency_file_the_edge_loads(tmp_path, late, capsys):
     assert camera_delay_ns(out) == int(round(cal.camera_delay_ms * 1e6))
     # A second recording made while the edge applied that delay measures the residual on top of it.
     rc = main(["calibrate", "latency", "--frames", str(tmp_path / "swing"), "--intrinsics",
-               str(tmp_path / "wrist.json"), "--applied-ms", "10", "--output", str(tmp_path / "l2.json")])
+               str(tmp_path / "wrist.json"), "--applied-ms", "10", "--out", str(tmp_path / "l2.json")])
     assert rc == 0
     assert load_latency(tmp_path / "l2.json").camera_delay_ms == pytest.approx(10 + cal.camera_delay_ms, abs=0.01)
 
@@ -190,7 +191,7 @@ def test_clock_offsets_and_round_trips_over_udp(tmp_path, capsys):
         assert "offset" in st.line() and st.uncertainty_ms < 5
         out = tmp_path / "latency.json"
         rc = main(["calibrate", "latency", "--peer", f"edge=127.0.0.1:{edge.port}", "--peer",
-                   f"headset=127.0.0.1:{headset.port}", "--count", "30", "--rate", "200", "--output", str(out)])
+                   f"headset=127.0.0.1:{headset.port}", "--count", "30", "--rate", "200", "--out", str(out)])
         text = capsys.readouterr().out
         assert rc == 0, text
         assert re.search(r"headset − edge: -148[45]\.\d+ ms", text), text
@@ -230,20 +231,11 @@ def test_the_edge_subtracts_the_camera_delay_from_frame_times(tmp_path):
     from egoguide.edge.config import config_from_dict
     from egoguide.edge.service import EdgeService
 
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(3)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    hs, ws, ctrl = (s.getsockname()[1] for s in socks)
-    for s in socks:
-        s.close()
     save_latency(tmp_path / "latency.json", LatencyCalibration(23.5))
-    cfg = config_from_dict({
-        "camera": {"device": "synthetic://?width=160&height=120&fps=20", "latency_file": str(tmp_path / "latency.json")},
-        "encoder": {"device": ""},
-        "headset": {"bind": f"127.0.0.1:{hs}", "exumi_bind": ""},
-        "workstation": {"url": f"udp://127.0.0.1:{ws}?bind=127.0.0.1:{ctrl}"},
-        "merge": {"merge_delay_ms": 0.0},
-    })
+    cfg = config_from_dict(edge_config(
+        RigPorts.free(), exumi=False,
+        camera={"device": "synthetic://?width=160&height=120&fps=20", "latency_file": str(tmp_path / "latency.json")},
+        merge={"merge_delay_ms": 0.0}))
     svc = EdgeService(cfg).start()
     try:
         assert svc.wait_ready(3.0) and svc.camera_delay_ns == 23_500_000
@@ -292,7 +284,7 @@ def test_cli_reads_a_session_log_and_adds_the_delay_already_applied(tmp_path, la
     save_latency(tmp_path / "latency.json", LatencyCalibration(10.0))
     save_calibration(tmp_path / "wrist.json", CameraCalibration(CAM, name="wrist"))
     rc = main(["calibrate", "latency", "--log", str(log.path), "--intrinsics", str(tmp_path / "wrist.json"),
-               "--output", str(tmp_path / "latency.json")])
+               "--out", str(tmp_path / "latency.json")])
     text = capsys.readouterr().out
     assert rc == 0, text
     cal = load_latency(tmp_path / "latency.json")
@@ -305,10 +297,7 @@ def test_frames_received_live_over_udp(late):
 
     _delay, frames, tp, ctrl = late
     efs = _edge_frames(frames[:30], tp, ctrl)
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
+    port = free_udp_port()
     got: list = []
     th = threading.Thread(target=lambda: got.extend(frames_from_listen(f"udp://?bind=127.0.0.1:{port}", 1.5)))
     th.start()

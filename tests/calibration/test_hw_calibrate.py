@@ -15,6 +15,7 @@ from egoguide.hw.rotary.can_emulator import CanEncoderEmulator
 from egoguide.hw.rotary.can_encoder import CanLayout
 from egoguide.hw.rotary.i2c_emulator import EmulatedAS5600, emulated_i2c_bus, remove_emulated_i2c_bus
 from egoguide.hw.rotary.serial_emulator import SerialEncoderEmulator
+from egoguide.hw.testing import wait_until
 
 _ids = itertools.count()
 
@@ -125,7 +126,7 @@ def test_guided_gripper_calibration(encoder, tmp_path):
 
     out_file = tmp_path / "gripper.json"
     rc, text = run_cli(["calibrate", "gripper", "--device", encoder.url, "--open-mm", "88", "--width-mm", "40",
-                        "--samples", "30", "--output", str(out_file)], ask)
+                        "--samples", "30", "--out", str(out_file)], ask)
     assert rc == 0, text
     assert "written to" in text and "travel 1100 counts" in text
     cal = GripperCalibration.load(out_file)
@@ -136,9 +137,7 @@ def test_guided_gripper_calibration(encoder, tmp_path):
     encoder.motion.hold(154)  # 300 counts open
     sm = RotarySampler(open_rotary(encoder.url), 200, cal).start()
     try:
-        end = time.monotonic() + 3
-        while sm.samples < 20 and time.monotonic() < end:
-            time.sleep(0.02)
+        assert wait_until(lambda: sm.samples >= 20, 3)
         g = sm.width_at(sm.ring.latest()[0])
         assert g.width_m == pytest.approx(0.040 * 300 / 500, abs=5e-4)
     finally:
@@ -164,7 +163,7 @@ def test_a_moving_gripper_is_refused_then_retried(tmp_path):
 
     try:
         rc, text = run_cli(["calibrate", "gripper", "--device", enc.url, "--open-mm", "80", "--samples", "40",
-                            "--output", str(tmp_path / "g.json")], ask)
+                            "--out", str(tmp_path / "g.json")], ask)
     finally:
         enc.close()
     assert rc == 0 and "hold the gripper still" in text and tries["n"] == 2
@@ -172,14 +171,14 @@ def test_a_moving_gripper_is_refused_then_retried(tmp_path):
 
 def test_calibration_errors_are_reported(tmp_path):
     rc, text = run_cli(["calibrate", "gripper", "--device", "serial:///dev/nonexistent-tty", "--open-mm", "80",
-                        "--output", str(tmp_path / "g.json")], lambda p: "")
+                        "--out", str(tmp_path / "g.json")], lambda p: "")
     assert rc == 1 and "cannot use the encoder" in text
     motion = EncoderMotion()
     motion.hold(2000)
     enc = I2CEnc(tmp_path, motion)
     try:  # the gripper never moves between "closed" and "open"
         rc, text = run_cli(["calibrate", "gripper", "--device", enc.url, "--open-mm", "80", "--samples", "5",
-                            "--output", str(tmp_path / "g.json")], lambda p: "")
+                            "--out", str(tmp_path / "g.json")], lambda p: "")
     finally:
         enc.close()
     assert rc == 1 and "moved only" in text and not (tmp_path / "g.json").exists()

@@ -5,15 +5,14 @@ from __future__ import annotations
 
 import logging
 import os
-import signal
 import socket
-import subprocess
 import sys
 import textwrap
 
 import pytest
 
 from egoguide.common.service import ErrorCounter, Notifier, Service, watchdog_interval_s
+from egoguide.hw.testing import ServiceProcess
 
 try:
     import systemd.daemon  # noqa: F401
@@ -101,10 +100,6 @@ def test_service_tick_paces_watchdog_and_status(notify_socket):
 
 
 def test_sigterm_stops_a_service_process_cleanly(tmp_path):
-    sock_path = str(tmp_path / "n.sock")
-    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    s.bind(sock_path)
-    s.settimeout(10)
     code = textwrap.dedent("""
         from egoguide.common.service import Service
         svc = Service("child")
@@ -116,27 +111,12 @@ def test_sigterm_stops_a_service_process_cleanly(tmp_path):
         svc.stop()
         print("clean:", svc.stop_reason)
     """)
-    env = dict(os.environ, NOTIFY_SOCKET=sock_path, WATCHDOG_USEC="100000")
-    p = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, text=True)
-    try:
-        assert s.recv(4096).startswith(b"READY=1")
-        assert s.recv(4096) == b"WATCHDOG=1"  # pinged from the loop every 50 ms
-        p.send_signal(signal.SIGTERM)
-        out, _ = p.communicate(timeout=10)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 0
-    assert "clean: SIGTERM" in out
-    msgs = []
-    s.settimeout(0.5)
-    try:
-        while True:
-            msgs.append(s.recv(4096))
-    except TimeoutError:
-        pass
-    assert any(m.startswith(b"STOPPING=1") for m in msgs)
-    s.close()
+    with ServiceProcess([sys.executable, "-c", code], tmp_path, "child", watchdog_usec=100_000) as p:
+        p.wait_ready(10)
+        p.wait_for("WATCHDOG=1", 2)  # pinged from the loop every 50 ms
+        assert p.stop(timeout=10) == 0, p.tail()
+        p.wait_for("STOPPING=1", 1)
+        assert "clean: SIGTERM" in p.output()
 
 
 def test_error_counter_counts_everything_and_limits_log_lines(caplog):

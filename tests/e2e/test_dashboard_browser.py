@@ -14,9 +14,9 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from ws_support import EdgeSender, daemon_thread, free_udp_port, ws_config
+from ws_support import EdgeSender, daemon_thread, ws_config
 
-from egoguide.hw.testing import Scene, SceneConfig
+from egoguide.hw.testing import Scene, SceneConfig, free_udp_port
 from egoguide.protocol import DeviceInfo, DeviceStatus
 
 CHROMIUM = "/usr/bin/chromium"

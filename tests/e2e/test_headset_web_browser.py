@@ -13,8 +13,9 @@ import time
 import cv2
 import numpy as np
 import pytest
-from headset_web_support import BROWSER_ARGS, CHROMIUM, WebRig, wait_until
+from headset_web_support import BROWSER_ARGS, CHROMIUM, WebRig
 
+from egoguide.hw.testing import wait_until
 from egoguide.protocol import (
     Guidance,
     HeadsetPacket,

@@ -10,15 +10,14 @@ import json
 import os
 import re
 import subprocess
-import sys
 import threading
 import time
 
 import lcm
 import numpy as np
 import pytest
-from ws_support import free_udp_port
 
+from egoguide.hw.testing import EGOGUIDE, ServiceProcess, free_udp_port, wait_until
 from egoguide.protocol import channels
 from egoguide.protocol.auth import generate_key
 from egoguide.protocol.transport.lcm import LcmTransport
@@ -57,9 +56,7 @@ def test_runner_in_real_time_with_sim_cameras_over_the_sim_link():
                               # limits here (the stale checks themselves are tested in lockstep)
                               RunnerConfig(task="pick_cube", max_state_age_s=0.5, max_image_age_s=0.5,
                                            deadline_s=0.5))
-        deadline = time.monotonic() + 5.0
-        while wrist.latest() is None and time.monotonic() < deadline:  # the cameras' first frames
-            time.sleep(0.02)
+        assert wait_until(lambda: wrist.latest() is not None, 5.0)  # the cameras' first frames
         runner.run(max_ticks=20)
         runner.finish()
         time.sleep(0.05)
@@ -93,15 +90,14 @@ def test_deploy_run_process_drives_the_bridge_process_over_udpm(tmp_path):
     generate_key(keyfile)
     env = {**os.environ}
     env.pop("NOTIFY_SOCKET", None)
-    bridge = subprocess.Popen([sys.executable, "-m", "egoguide.cli.main", "robot-bridge", "run", "--robot", "sim",
-                               "--lcm", url, "--key-file", str(keyfile), "--sim-link", link],
-                              env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    bridge = ServiceProcess(EGOGUIDE + ["robot-bridge", "run", "--robot", "sim", "--lcm", url, "--key-file",
+                                        str(keyfile), "--sim-link", link], tmp_path, "bridge")
     try:
-        time.sleep(1.0)
+        bridge.wait_ready()
         cfg = tmp_path / "runner.toml"
         cfg.write_text(f'[runner]\nlcm_url = "{url}"\nkey_file = "{keyfile}"\n'
                        f'store = "{tmp_path / "rollouts"}"\n')
-        run = subprocess.run([sys.executable, "-m", "egoguide.cli.main", "deploy", "run", "--ckpt", "oracle",
+        run = subprocess.run([*EGOGUIDE, "deploy", "run", "--ckpt", "oracle",
                               "--robot", "sim", "--config", str(cfg), "--sim-link", link, "--duration", "3"],
                              env=env, capture_output=True, text=True, timeout=60)
         assert run.returncode == 0, run.stderr[-2000:]
@@ -113,8 +109,8 @@ def test_deploy_run_process_drives_the_bridge_process_over_udpm(tmp_path):
         rows = st.catalog.episodes()
         assert len(rows) == 1 and rows[0].frames >= 20 and rows[0].task == "pick_cube"  # the bridge's task
         st.close()
+        assert bridge.stop() == 0, bridge.tail()
     finally:
-        bridge.terminate()
-        out, err = bridge.communicate(timeout=10)
-    assert bridge.returncode == 0, err[-2000:]
+        bridge.close()
+    err = bridge.output()
     assert "refused" not in err or "0 refused" in err

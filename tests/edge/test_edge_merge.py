@@ -11,6 +11,7 @@ from egoguide.common.geometry import quat_angle
 from egoguide.common.ringbuffer import TimeRing
 from egoguide.edge.merge import MergeConfig, pair_headset
 from egoguide.hw.headset import Trajectory
+from egoguide.hw.testing import free_udp_port, wait_until
 from egoguide.protocol import HeadsetPacket
 
 MS = 1_000_000
@@ -118,7 +119,6 @@ def test_slerp_takes_the_short_way_across_the_double_cover(traj):
 
 
 def test_exumi_stream_pairs_on_receive_time_without_clock_sync():
-    import socket
     import time
 
     from egoguide.edge.merge import Merger
@@ -126,16 +126,10 @@ def test_exumi_stream_pairs_on_receive_time_without_clock_sync():
     from egoguide.protocol import Missing
 
     link = HeadsetLink(HeadsetLinkConfig(bind=("127.0.0.1", 0), exumi_bind=("127.0.0.1", 0))).start()
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    emu = HeadsetEmulator(HeadsetEmulatorConfig(edge=link.local_addr, bind=("127.0.0.1", port), exumi=True,
+    emu = HeadsetEmulator(HeadsetEmulatorConfig(edge=link.local_addr, bind=("127.0.0.1", free_udp_port()), exumi=True,
                                                 exumi_port=link.exumi_addr[1])).start()
     try:
-        end = time.monotonic() + 5
-        while link.stats.exumi < 40 and time.monotonic() < end:
-            time.sleep(0.02)
+        wait_until(lambda: link.stats.exumi >= 40, 5)
         m = Merger(MergeConfig(), link, None)
         t = time.monotonic_ns() - 30_000_000  # a frame from 30 ms ago: samples on both sides
         f = m.merge(1, t, None)
@@ -169,9 +163,7 @@ def test_a_frame_is_ready_once_the_sample_after_it_and_its_nearest_image_are_in(
         n = link.stats.packets
         tx.send(HeadsetPacket(t_ns=t, head=Pose(), wrist=Pose(), head_image=img if with_image else None,
                               head_image_t_ns=t if with_image else None))
-        end = time.monotonic() + 2
-        while link.stats.packets == n and time.monotonic() < end:
-            time.sleep(0.0005)
+        assert wait_until(lambda: link.stats.packets != n, 2, step=0.0005)
         assert link.stats.packets == n + 1
 
     try:

@@ -19,6 +19,7 @@ from egoguide.edge.service import EdgeService
 from egoguide.hw.headset import HeadsetEmulator, HeadsetEmulatorConfig
 from egoguide.hw.rotary import EncoderMotion, GripperCalibration
 from egoguide.hw.rotary.i2c_emulator import EmulatedAS5600, emulated_i2c_bus, remove_emulated_i2c_bus
+from egoguide.hw.testing import RigPorts, edge_config, wait_until
 from egoguide.protocol import (
     DeviceStatus,
     EdgeFrame,
@@ -32,32 +33,14 @@ from egoguide.protocol.clocksync import TimeSyncClient
 from egoguide.protocol.transport import open_transport
 
 
-def free_ports(n):
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
-
-
 def names(fs):
     return [Missing(f.missing).names() for f in fs]
 
 
-def wait_until(pred, timeout=4.0, step=0.02):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return pred()
-
-
 class Rig:
     def __init__(self, tmp, key=None):
-        hs, guid, ctrl, ws, ex = free_ports(5)
+        ports = RigPorts.free()
+        hs, guid, ctrl, ws = ports.headset, ports.guidance, ports.control, ports.workstation
         self.node = tmp / "video0"
         self.node.touch()
         self.bus = f"edge{id(self)}"
@@ -66,15 +49,11 @@ class Rig:
         emulated_i2c_bus(self.bus).attach(0x36, EmulatedAS5600(self.motion))
         cal = tmp / "gripper.json"
         GripperCalibration.fit([(3900, 0.0), (804, 0.1)]).save(cal)
-        self.cfg = config_from_dict({
-            "edge": {"sender": "edge-test", "status_interval_s": 0.5, "ready_timeout_s": 3.0,
-                     "key_file": str(tmp / "edge.key") if key else ""},
-            "camera": {"device": f"synthetic://?width=320&height=240&fps=20&device={self.node}"},
-            "encoder": {"device": f"emulated-i2c://{self.bus}/0x36", "calibration": str(cal)},
-            "headset": {"bind": f"127.0.0.1:{hs}", "exumi_bind": f"127.0.0.1:{ex}", "guidance_port": guid},
-            "workstation": {"url": f"udp://127.0.0.1:{ws}?bind=127.0.0.1:{ctrl}"},
-            "merge": {"state_hold_s": 0.5},
-        })
+        self.cfg = config_from_dict(edge_config(
+            ports, camera=f"synthetic://?width=320&height=240&fps=20&device={self.node}",
+            encoder={"device": f"emulated-i2c://{self.bus}/0x36", "calibration": str(cal)},
+            edge={"status_interval_s": 0.5, "ready_timeout_s": 3.0, "key_file": str(tmp / "edge.key") if key else ""},
+            merge={"state_hold_s": 0.5}))
         self.key = key
         self.ws = open_transport(f"udp://127.0.0.1:{ctrl}?bind=127.0.0.1:{ws}", sender="ws", clock="ws", key=key)
         self.out = io.StringIO()
@@ -371,16 +350,10 @@ class LateImageHeadset:
 
 
 def small_edge(merge=None, edge=None):
-    hs, guid, ctrl, ws = free_ports(4)
-    cfg = config_from_dict({
-        "edge": {"sender": "edge-q", "status_interval_s": 0.3, **(edge or {})},
-        "camera": {"device": "synthetic://?width=160&height=120&fps=20"},
-        "encoder": {"device": ""},
-        "headset": {"bind": f"127.0.0.1:{hs}", "exumi_bind": "", "guidance_port": guid},
-        "workstation": {"url": f"udp://127.0.0.1:{ws}?bind=127.0.0.1:{ctrl}"},
-        "merge": merge or {},
-    })
-    return cfg, (hs, guid, ctrl, ws)
+    p = RigPorts.free()
+    cfg = config_from_dict(edge_config(p, exumi=False, edge={"sender": "edge-q", "status_interval_s": 0.3, **(edge or {})},
+                                       merge=merge or {}))
+    return cfg, (p.headset, p.guidance, p.control, p.workstation)
 
 
 @pytest.mark.parametrize("delay_ms", [None, 0.0])

@@ -10,8 +10,9 @@ import threading
 import time
 
 import pytest
-from headset_web_support import PageClient, WebRig, wait_until
+from headset_web_support import PageClient, WebRig
 
+from egoguide.hw.testing import wait_until
 from egoguide.protocol import Image, Missing, Pose, TaskList
 
 HEAD = Pose((0.1, 1.6, -0.2))

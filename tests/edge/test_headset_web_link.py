@@ -13,10 +13,11 @@ import urllib.error
 import urllib.request
 
 import pytest
-from headset_web_support import Closed, PageClient, WebRig, wait_until
+from headset_web_support import Closed, PageClient, WebRig
 
 from egoguide.edge.config import ConfigError, config_from_dict
 from egoguide.edge.pairing import NOT_PAIRED, TOO_MANY, WRONG_CODE, Pairing, PairingConfig, PairingRefused
+from egoguide.hw.testing import EGOGUIDE, RigPorts, ServiceProcess, edge_config, wait_until, write_toml
 from egoguide.protocol import (
     Guidance,
     HeadsetPacket,
@@ -393,70 +394,25 @@ def test_the_example_config_documents_every_web_key():
 def test_edge_run_prints_the_page_address_and_code_and_shows_it_in_status(tmp_path):
     """`egoguide edge run` as a process under a notify socket: the log line names the page's address
     and the code, STATUS= carries them until a page connects, and that code pairs."""
-    import os
     import re
-    import signal
-    import socket
-    import subprocess
-    import sys
 
-    from headset_web_support import free_ports
-
-    hs, ctrl, wsp = free_ports(3)
-    cfg = tmp_path / "edge.toml"
-    cfg.write_text(f"""
-[edge]
-ready_timeout_s = 2.0
-[camera]
-device = "synthetic://?width=160&height=120&fps=20"
-[encoder]
-device = ""
-[headset]
-bind = "127.0.0.1:{hs}"
-exumi_bind = ""
-[workstation]
-url = "udp://127.0.0.1:{wsp}?bind=127.0.0.1:{ctrl}"
-[web]
-enabled = true
-bind = "127.0.0.1:0"
-tls = "off"
-state_dir = "{tmp_path / 'web'}"
-""")
-    sock_path = str(tmp_path / "notify.sock")
-    ns = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    ns.bind(sock_path)
-    ns.settimeout(10)
-    env = dict(os.environ, NOTIFY_SOCKET=sock_path)
-    for k in ("WATCHDOG_USEC", "WATCHDOG_PID", "INVOCATION_ID", "JOURNAL_STREAM"):
-        env.pop(k, None)
-    p = subprocess.Popen([sys.executable, "-m", "egoguide.cli.main", "edge", "run", "--config", str(cfg)], env=env,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        msgs = []
-        end = time.monotonic() + 15
-        while time.monotonic() < end and not any(m.startswith("READY=1") for m in msgs):
-            msgs.append(ns.recv(4096).decode())
-        ready = next(m for m in msgs if m.startswith("READY=1"))
-        m = re.search(r"headset page (http://127\.0\.0\.1:(\d+)/) code (\d{6})", ready)
-        assert m, ready
+    ports = RigPorts.free()
+    cfg = write_toml(tmp_path / "edge.toml", edge_config(
+        ports, exumi=False, edge={"ready_timeout_s": 2.0},
+        web={"enabled": True, "bind": "127.0.0.1:0", "tls": "off", "state_dir": str(tmp_path / "web")}))
+    with ServiceProcess(EGOGUIDE + ["edge", "run", "--config", str(cfg)], tmp_path, "edge") as edge:
+        edge.wait_ready(15)
+        status = edge.wait_for("STATUS=", 5)
+        m = re.search(r"headset page (http://127\.0\.0\.1:(\d+)/) code (\d{6})", status)
+        assert m, status
         url, port, code = m.group(1), int(m.group(2)), m.group(3)
         c = PageClient(f"ws://127.0.0.1:{port}/ws")
         c.pair(code)
         c.start_reader()
         stream(c, 20)
-        status = ""
-        end = time.monotonic() + 5
-        while time.monotonic() < end and "web quest-" not in status:
-            status = ns.recv(4096).decode()
-        assert "web quest-1" in status  # connected: the code is no longer shown
+        assert "web quest-1" in edge.wait_for("STATUS=.*web quest-", 5)  # connected: the code is no longer shown
         c.close()
-        p.send_signal(signal.SIGTERM)
-        _, err = p.communicate(timeout=15)
-        assert p.returncode == 0, err
+        assert edge.stop() == 0, edge.tail()
+        err = edge.output()
         assert f"headset page: {url} (pairing code {code}" in err
         assert "headset page quest-1 connected" in err
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.communicate()
-        ns.close()

@@ -10,16 +10,8 @@ import pytest
 
 from egoguide.common.registry import DeviceURLError
 from egoguide.hw.camera import CameraError, CameraStream, JpegEncoder, decode_jpeg, open_camera
+from egoguide.hw.testing import wait_until
 from egoguide.protocol import DEFAULT_LIMITS
-
-
-def wait_until(pred, timeout=3.0, step=0.01):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return pred()
 
 
 @pytest.fixture(scope="module")

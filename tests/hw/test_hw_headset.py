@@ -11,24 +11,8 @@ import time
 import pytest
 
 from egoguide.hw.headset import HeadsetEmulator, HeadsetEmulatorConfig, HeadsetLink, HeadsetLinkConfig
+from egoguide.hw.testing import free_udp_port, wait_until
 from egoguide.protocol import Guidance, HeadsetPacket, Pose, TaskList, encode, generate_key
-
-
-def free_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
-
-
-def wait_until(pred, timeout=4.0, step=0.02):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return pred()
 
 
 @pytest.fixture
@@ -37,7 +21,7 @@ def pair(request):
     made = []
 
     def make(key=None, emu_key=None, **emu_kw):
-        port = free_port()
+        port = free_udp_port()
         link = HeadsetLink(HeadsetLinkConfig(bind=("127.0.0.1", 0), exumi_bind=("127.0.0.1", 0),
                                              guidance_port=port, jump_confirm=3), key=key).start()
         out = io.StringIO()

@@ -8,6 +8,7 @@ import threading
 import pytest
 
 from egoguide.hw.robot.robotiq import GripperError, RobotiqConfig, RobotiqEmulator, RobotiqGripper
+from egoguide.hw.testing import free_ports
 
 
 def test_width_maps_onto_calibrated_positions():
@@ -61,9 +62,6 @@ def test_bad_replies_are_clear_errors(reply, match):
 
 
 def test_unreachable_gripper_says_what_to_check():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()  # nothing listens there now
+    (port,) = free_ports(1, "tcp")  # nothing listens there
     with pytest.raises(GripperError, match="URCap"):
         RobotiqGripper(RobotiqConfig(host="127.0.0.1", port=port)).connect()

@@ -11,6 +11,7 @@ import time
 
 import pytest
 
+from egoguide.hw.testing import free_udp_port
 from egoguide.protocol import FragmentError, Heartbeat, Limits, OversizeError, ProtocolError, encode
 from egoguide.protocol.transport import TransportError, open_transport
 from egoguide.protocol.transport.fragment import HEADER, HEADER_LEN, MAGIC, Fragmenter, Reassembler
@@ -284,10 +285,7 @@ def test_send_without_any_peer_is_a_clear_error():
 
 
 def test_unreachable_peer_does_not_break_the_loop():
-    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    probe.bind(("127.0.0.1", 0))
-    dead = probe.getsockname()
-    probe.close()  # nothing listens there now: the kernel answers with ICMP port unreachable
+    dead = ("127.0.0.1", free_udp_port())  # nothing listens there: the kernel answers with ICMP port unreachable
     t = UdpTransport(peer=dead, bind=("127.0.0.1", 0))
     try:
         for _ in range(3):

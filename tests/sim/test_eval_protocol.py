@@ -7,8 +7,9 @@ import json
 
 import numpy as np
 import pytest
-from deploy_support import GoTo, one_thread, tiny_policies
+from deploy_support import GoTo, tiny_policies
 
+from egoguide.hw.testing import one_thread
 from egoguide.sim import World
 from egoguide.sim.eval import (
     EvalConfig,
@@ -83,7 +84,7 @@ def test_eval_cli_compares_methods_on_the_same_layouts_and_writes_json(tmp_path,
 
     out = tmp_path / "eval.json"
     rc = main(["eval", "--ckpt", "oracle", "--ckpt", "oracle", "--name", "a", "--name", "b", "--task", "occluded",
-               "--trials", "1", "--seed", "2", "--json", str(out), "--store", str(tmp_path / "rollouts")])
+               "--trials", "1", "--seed", "2", "--out", str(out), "--store", str(tmp_path / "rollouts")])
     assert rc == 0
     doc = json.loads(out.read_text())
     assert doc["same_layouts"] and [r["method"] for r in doc["results"]] == ["a", "b"]

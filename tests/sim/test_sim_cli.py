@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
 
 import cv2
 
+from egoguide.hw.testing import free_udp_port
 from egoguide.protocol import HeadsetPacket
 from egoguide.protocol.transport import open_transport
 from egoguide.sim.link import SimStateSubscriber
@@ -40,10 +40,7 @@ def test_tasks_and_snapshot(tmp_path):
 
 def test_sim_headset_process_streams_and_publishes_the_world():
     rx = open_transport("udp://127.0.0.1:0?bind=127.0.0.1:0", sender="edge-test", clock="edge")
-    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    probe.bind(("127.0.0.1", 0))  # a free port for the world state
-    state_port = probe.getsockname()[1]
-    probe.close()
+    state_port = free_udp_port()  # for the world state
     p = subprocess.Popen([*EGOGUIDE, "sim", "headset", "--task", "pick_cube", "--mode", "unguided",
                           "--episodes", "1", "--idle", "0.2", "--edge", f"127.0.0.1:{rx.local_addr[1]}",
                           "--bind", "127.0.0.1:0", "--state-port", str(state_port), "--quiet",

@@ -15,6 +15,7 @@ import pytest
 from egoguide.hw.camera import CameraError, CameraStream, open_camera
 from egoguide.hw.headset import HeadsetEmulatorConfig
 from egoguide.hw.rotary import GripperCalibration, RotaryError, RotarySampler, open_rotary
+from egoguide.hw.testing import free_ports, free_udp_port, wait_until
 from egoguide.protocol import Guidance, HeadsetPacket
 from egoguide.protocol.transport import open_transport
 from egoguide.sim.devices import SimHeadsetEmulator, SimRig
@@ -104,10 +105,7 @@ def test_rotary_reports_the_gripper_width_through_the_calibration(rig):
 
 
 def test_no_world_is_a_clear_error():
-    free = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    free.bind(("127.0.0.1", 0))
-    port = free.getsockname()[1]
-    free.close()
+    port = free_udp_port()
     cam = open_camera(f"sim://127.0.0.1:{port}?wait=0.2")
     with pytest.raises(CameraError) as e:
         cam.open()
@@ -210,10 +208,7 @@ def test_sim_headset_streams_the_world_and_takes_guidance_back():
         assert 200 < ahead < 300  # the 250 ms clock offset
         rx.send(Guidance(frame_index=1, frame_t_ns=0, wrist_novelty=81.0, head_novelty=12.5, pose_novelty=40.0),
                 addr=pkts[-1][1])
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline and not session.guidance:
-            time.sleep(0.02)
-        assert session.guidance and session.guidance[-1][1] == (81.0, 12.5, 40.0)
+        assert wait_until(lambda: session.guidance, 1.0) and session.guidance[-1][1] == (81.0, 12.5, 40.0)
     finally:
         emu.stop()
         rx.close()
@@ -252,17 +247,10 @@ def test_world_to_edge_to_workstation_and_guidance_back(tmp_path):
     from egoguide.edge.service import EdgeService
     from egoguide.protocol import EdgeFrame, Missing
 
-    def free_port() -> int:
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
-        p = s.getsockname()[1]
-        s.close()
-        return p
-
     session = LiveSession("pick_cube", "unguided", seed=8, idle_s=0.2, pre_s=0.2)
     rig = SimRig(session, publish=("127.0.0.1", 0))
     state_port = rig.publisher.addr[1]
-    guidance_port, ctrl_port = free_port(), free_port()
+    guidance_port, ctrl_port = free_ports(2)
     ws = open_transport(f"udp://127.0.0.1:{ctrl_port}?bind=127.0.0.1:0", sender="ws-test", clock="ws")
     cal = tmp_path / "gripper.json"
     GripperCalibration.fit([(3900, 0.0), ((3900 + 1000) % 4096, 0.088)], 4096, source="sim").save(cal)
@@ -309,10 +297,7 @@ def test_world_to_edge_to_workstation_and_guidance_back(tmp_path):
         assert any(x.recording for x in frames)
         assert all(abs(x.pairing_error_ns) < 20e6 for x in complete)
         assert all(0.0 < x.wrist_pose.position[2] < 0.6 for x in complete)
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline and not session.guidance:
-            time.sleep(0.05)
-        assert session.guidance and session.guidance[-1][1] == (55.0, 44.0, 33.0)
+        assert wait_until(lambda: session.guidance, 1.0) and session.guidance[-1][1] == (55.0, 44.0, 33.0)
     finally:
         stop.set()
         th.join(timeout=3)

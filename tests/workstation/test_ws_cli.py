@@ -10,10 +10,10 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from ws_support import EdgeSender, daemon_thread, free_udp_port, ws_config
+from ws_support import EdgeSender, daemon_thread, ws_config
 
 from egoguide.cli.main import main
-from egoguide.hw.testing import FRAME_NS, Scene, SceneConfig
+from egoguide.hw.testing import FRAME_NS, Scene, SceneConfig, free_udp_port, verify_unit
 from egoguide.workstation.dataset.stats import compute
 from egoguide.workstation.filters import FilterConfig
 from egoguide.workstation.recorder import Recorder, RecorderConfig, RigInfo
@@ -94,7 +94,7 @@ def test_list_export_verify(store_dir, capsys, tmp_path):
     assert main(["dataset", "list", "--store", str(store_dir), "--status", "rejected"]) == 0
     out = capsys.readouterr().out
     assert "s1-b-0004" in out and "blurred_wrist" in out and "2 episode(s)" in out
-    assert main(["dataset", "export", str(tmp_path / "lr"), "--store", str(store_dir), "--task", "pick cube"]) == 0
+    assert main(["dataset", "export", "--out", str(tmp_path / "lr"), "--store", str(store_dir), "--task", "pick cube"]) == 0
     assert "LeRobotDataset v3.0, 5 episodes, 250 frames" in capsys.readouterr().out
     assert main(["dataset", "verify", "--store", str(store_dir)]) == 0
     assert "7 of 7 episode(s) verified" in capsys.readouterr().out
@@ -121,7 +121,7 @@ def test_replay_command(tmp_path, capsys):
 
 
 def test_example_config_loads():
-    r = subprocess.run([sys.executable, "-m", "egoguide.cli.main", "workstation", "check-config", str(EXAMPLE)],
+    r = subprocess.run([sys.executable, "-m", "egoguide.cli.main", "workstation", "check-config", "--config", str(EXAMPLE)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
@@ -134,10 +134,4 @@ def test_systemd_unit_verifies(tmp_path):
     for want in ("Type=notify", "WatchdogSec=", "Restart=on-failure", "StateDirectory=egoguide",
                  "NoNewPrivileges=yes", "ProtectSystem=strict", "workstation run --config"):
         assert want in text
-    exe = Path(sys.executable).with_name("egoguide")  # verify wants ExecStart to exist
-    unit = tmp_path / UNIT.name
-    unit.write_text(text.replace("/opt/egoguide/.venv/bin/egoguide", str(exe)))
-    r = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60,
-                       cwd=tmp_path)
-    problems = [x for x in r.stderr.splitlines() if UNIT.name in x or "Unknown" in x]
-    assert r.returncode == 0 and not problems, r.stderr
+    assert not verify_unit(UNIT, tmp_path)

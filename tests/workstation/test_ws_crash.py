@@ -8,9 +8,9 @@ import signal
 import threading
 import time
 
-from ws_support import EdgeSender, NotifySocket, free_udp_port, start_daemon_process, write_toml, ws_config
+from ws_support import EdgeSender, daemon_process, ws_config
 
-from egoguide.hw.testing import Scene
+from egoguide.hw.testing import Scene, free_udp_port, write_toml
 from egoguide.workstation.sessionlog import read_events, session_files
 from egoguide.workstation.store import Store
 
@@ -20,8 +20,7 @@ FPS = 20
 def test_kill_9_mid_episode_loses_at_most_half_a_second(tmp_path):
     port = free_udp_port()
     cfg = write_toml(tmp_path / "ws.toml", ws_config(tmp_path, port, session="crash"))
-    notify = NotifySocket(tmp_path / "notify.sock")
-    p = start_daemon_process(cfg, notify, tmp_path / "daemon.log")
+    p = daemon_process(cfg, tmp_path)
     edge = EdgeSender(port)
     stop = threading.Event()
     sent_at: list[float] = []
@@ -36,33 +35,26 @@ def test_kill_9_mid_episode_loses_at_most_half_a_second(tmp_path):
             time.sleep(1 / FPS)
 
     try:
-        notify.wait_for("READY=1")
+        p.wait_ready()
         th = threading.Thread(target=stream)
         th.start()
         time.sleep(1.0 + random.Random(4).random())  # somewhere in the middle of the episode
         os.kill(p.pid, signal.SIGKILL)
         killed_at = time.monotonic()
-        p.wait(timeout=10)
+        p.proc.wait(timeout=10)
         stop.set()
         th.join()
         sent_before = sum(1 for t in sent_at if t < killed_at)
         assert sent_before >= 20
         assert list((tmp_path / "state" / "store" / "recording").glob("*.eglog")), "the open log survives"
 
-        notify2 = NotifySocket(tmp_path / "notify2.sock")
-        p2 = start_daemon_process(cfg, notify2, tmp_path / "daemon2.log")
-        notify2.wait_for("READY=1")
-        p2.send_signal(signal.SIGTERM)
-        assert p2.wait(timeout=20) == 0
-        notify2.close()
+        with daemon_process(cfg, tmp_path, "daemon2") as p2:
+            p2.wait_ready()
+            assert p2.stop() == 0, p2.tail()
     finally:
         stop.set()
-        for proc in (p, locals().get("p2")):
-            if proc is not None and proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        p.close()
         edge.close()
-        notify.close()
 
     store = Store(tmp_path / "state" / "store", readonly=True)
     [row] = store.catalog.episodes()

@@ -3,26 +3,15 @@ systemd notifications, bad input."""
 
 from __future__ import annotations
 
-import signal
 import socket
 import subprocess
 import sys
 import time
 
 import pytest
-from ws_support import (
-    EdgeSender,
-    NotifySocket,
-    daemon_thread,
-    episode_digest,
-    free_udp_port,
-    start_daemon_process,
-    wait_until,
-    write_toml,
-    ws_config,
-)
+from ws_support import EdgeSender, daemon_process, daemon_thread, episode_digest, ws_config
 
-from egoguide.hw.testing import Scene
+from egoguide.hw.testing import Scene, free_udp_port, wait_until, write_toml
 from egoguide.protocol import DeviceInfo, DeviceStatus, decode_envelope
 from egoguide.protocol.channels import DEVICE_STATUS, EDGE_FRAME, RECORDER_EVENT
 from egoguide.workstation.config import from_dict
@@ -132,27 +121,18 @@ def test_replay_at_speed_keeps_the_pace(tmp_path):
 def test_daemon_subprocess_notifies_systemd_and_stops_cleanly(tmp_path):
     port = free_udp_port()
     cfg = write_toml(tmp_path / "ws.toml", ws_config(tmp_path, port, session="svc"))
-    notify = NotifySocket(tmp_path / "notify.sock")
-    p = start_daemon_process(cfg, notify, tmp_path / "daemon.log", watchdog_usec=300_000)
-    try:
-        ready = notify.wait_for("READY=1")
-        assert ready
-        assert "listening on" in notify.wait_for("STATUS=")
-        notify.wait_for("WATCHDOG=1", timeout=5)
+    with daemon_process(cfg, tmp_path, watchdog_usec=300_000) as p:
+        p.wait_ready()
+        assert "listening on" in p.wait_for("STATUS=")
+        p.wait_for("WATCHDOG=1", timeout=5)
         edge = EdgeSender(port)
         edge.send(Scene().frames(40), on=lambda k: k < 30)
         assert edge.events(timeout=10, until="accepted")
         edge.send(Scene().frames(40, start_index=100, t0_ns=2 * 10**12), on=lambda k: True)  # left open
         time.sleep(0.3)
         edge.close()
-        p.send_signal(signal.SIGTERM)
-        assert p.wait(timeout=20) == 0
-        notify.wait_for("STOPPING=1")
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-        notify.close()
+        assert p.stop() == 0, p.tail()
+        p.wait_for("STOPPING=1")
     rows = Store(tmp_path / "state" / "store", readonly=True).catalog.episodes()
     assert [(r.frames, r.end_reason) for r in rows] == [(30, "stopped"), (40, "shutdown")]
     assert rows[1].interrupted and rows[1].status == "accepted"
@@ -163,7 +143,7 @@ def test_bad_config_is_a_clear_error(tmp_path):
     p.write_text("[filters]\nblur_threshold = 3\n")
     r = subprocess.run([sys.executable, "-m", "egoguide.cli.main", "workstation", "run", "--config", str(p)],
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "unknown filter settings: blur_threshold" in r.stderr
+    assert r.returncode == 2 and f"{p}: [filters] unknown key 'blur_threshold'" in r.stderr
 
 
 def test_faults_over_udp_reordered_duplicated_missing_and_undecodable(tmp_path):

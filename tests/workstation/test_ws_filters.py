@@ -7,7 +7,7 @@ from dataclasses import replace
 
 import pytest
 
-from egoguide.hw.testing import Scene, SceneConfig
+from egoguide.hw.testing import Scene, SceneConfig, wait_until
 from egoguide.protocol import Missing
 from egoguide.workstation.filters import FilterConfig, evaluate
 from egoguide.workstation.store import Store, StoreConfig
@@ -126,7 +126,6 @@ def test_unknown_settings_are_refused():
 
 
 def test_metrics_computed_while_recording_give_the_same_decision(tmp_path):
-    import time as _t
 
     from egoguide.workstation.filters import LiveMetrics, MetricsWorker
 
@@ -135,9 +134,7 @@ def test_metrics_computed_while_recording_give_the_same_decision(tmp_path):
     for i in range(len(ep)):
         for view in ("wrist", "head"):
             worker.submit(live, int(ep.index[i]), int(ep.t_ns[i]), view, ep.jpeg(view, i))
-    end = _t.monotonic() + 10
-    while len(live.values) < 2 * len(ep) and _t.monotonic() < end:
-        _t.sleep(0.01)
+    wait_until(lambda: len(live.values) >= 2 * len(ep), 10)
     worker.stop()
     assert len(live.values) == 2 * len(ep)
     with_live = evaluate(ep, live=live)

@@ -11,9 +11,9 @@ import time
 from pathlib import Path
 
 import pytest
-from ws_support import EdgeSender, daemon_thread, free_udp_port, ws_config
+from ws_support import EdgeSender, daemon_thread, ws_config
 
-from egoguide.hw.testing import Scene
+from egoguide.hw.testing import Scene, free_udp_port
 from egoguide.protocol.channels import EDGE_FRAME, RECORDER_EVENT
 from egoguide.protocol.transport import open_transport
 from egoguide.workstation.store import Store

@@ -170,10 +170,10 @@ def test_hook_failure_does_not_lose_the_episode(tmp_path):
 def test_full_disk_stops_recording_cleanly_and_corrupts_nothing(tmp_path):
     """On a real 3 MiB filesystem (a tmpfs in a private mount namespace, so it needs no root outside
     and vanishes with the process), the disk fills mid-episode. The scenario and its checks run in
-    that namespace: tests/ws_diskfull.py."""
+    that namespace: tests/workstation/ws_diskfull.py."""
     mnt = tmp_path / "small"
     mnt.mkdir()
-    script = Path(__file__).resolve().parents[1] / "ws_diskfull.py"
+    script = Path(__file__).resolve().with_name("ws_diskfull.py")
     inner = f"mount -t tmpfs -o size=3m tmpfs '{mnt}' && exec '{sys.executable}' '{script}' '{mnt}'"
     if shutil.which("unshare") is None:
         pytest.skip("needs unshare(1) to mount a size-limited tmpfs in a private mount namespace")

@@ -22,7 +22,7 @@ from egoguide.protocol import channels
 from egoguide.protocol.auth import generate_key
 from egoguide.protocol.transport.common import TransportError
 from egoguide.workstation.control.bridge import BridgeConfigError, RobotBridge, load_config, log
-from egoguide.workstation.control.clock import RealClock
+from egoguide.workstation.control.clock import BridgeClock, RealClock
 from egoguide.workstation.control.runner import (
     PolicyRunner,
     RunnerConfigError,
@@ -42,7 +42,8 @@ def register_bridge(sub: argparse._SubParsersAction) -> None:
     for name, help_ in (("run", "connect to the robot and serve commands from the LCM bus"),
                         ("check", "validate the configuration and print the effective limits (no robot)")):
         q = s2.add_parser(name, help=help_)
-        q.add_argument("--config", help="robot-bridge TOML file (see deploy/robot-bridge.example.toml)")
+        q.add_argument("--config", "-c", metavar="FILE",
+                       help="robot-bridge TOML file (see deploy/robot-bridge.example.toml)")
         q.add_argument("--robot", help="backend: sim, flexiv or ur (overrides [bridge] robot)")
         q.add_argument("--lcm", dest="lcm_url", help="LCM URL (default from the config, else udpm TTL 0)")
         q.add_argument("--key-file", dest="key_file", help="HMAC key file (required for a real robot)")
@@ -51,10 +52,15 @@ def register_bridge(sub: argparse._SubParsersAction) -> None:
                        help="sim robot: publish its world on HOST:PORT for sim:// cameras ([robot.sim] link)")
         q.set_defaults(func=cmd_bridge_run if name == "run" else cmd_bridge_check)
     q = s2.add_parser("keygen", help="write a new random key file (mode 600) for the bridge and the runner")
-    q.add_argument("path", help="where to write it, e.g. /etc/egoguide/robot.key")
+    q.add_argument("--out", "-o", required=True, metavar="FILE", help="where to write it, e.g. /etc/egoguide/robot.key")
     q.add_argument("--force", action="store_true", help="overwrite an existing file")
     q.set_defaults(func=cmd_keygen)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+
+
+def _channels(prefix: str, *names: str) -> str:
+    """An LCM subscription regex for exactly these channels (LCM anchors it as ``^...$``)."""
+    return "(" + "|".join(re.escape(prefix + n) for n in names) + ")"
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -68,7 +74,7 @@ def _robot_overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def cmd_keygen(args: argparse.Namespace) -> int:
-    p = Path(args.path)
+    p = Path(args.out)
     if p.exists() and not args.force:
         print(f"robot-bridge: {p} exists; pass --force to replace it (the runner needs the same key)",
               file=sys.stderr)
@@ -112,8 +118,9 @@ def cmd_bridge_run(args: argparse.Namespace) -> int:
     svc = Service("robot-bridge")
     b = cfg.bridge
     try:
+        # Commands, and time-sync requests: a runner on another host syncs to our clock.
         transport = open_transport(b.lcm_url, key=cfg.key, sender=b.sender, clock="bridge",
-                                   subscribe=re.escape(b.channel_prefix + channels.ROBOT_COMMAND),
+                                   subscribe=_channels(b.channel_prefix, channels.ROBOT_COMMAND, channels.TIME_SYNC),
                                    channel_prefix=b.channel_prefix)
     except TransportError as e:
         print(f"robot-bridge: {e}", file=sys.stderr)
@@ -147,7 +154,7 @@ def register_deploy(sub: argparse._SubParsersAction) -> None:
     q = s2.add_parser("run", help="the policy runner: observations -> policy -> timed targets to the bridge")
     q.add_argument("--ckpt", required=True, help="policy run/checkpoint folder, or 'oracle' (the sim robot's)")
     q.add_argument("--robot", default="sim", help="robot backend: sim, flexiv or ur (its camera defaults)")
-    q.add_argument("--config", help="runner TOML ([runner] table; see deploy/runner.example.toml)")
+    q.add_argument("--config", "-c", metavar="FILE", help="runner TOML ([runner] table; see deploy/runner.example.toml)")
     q.add_argument("--lcm", dest="lcm_url", help="LCM URL of the bridge's bus")
     q.add_argument("--key-file", dest="key_file", help="the bridge's HMAC key file")
     q.add_argument("--task", help="task name (default: the policy's only task)")
@@ -211,30 +218,35 @@ def cmd_deploy_run(args: argparse.Namespace) -> int:
 
     svc = Service("policy-runner")
     try:
+        sync = cfg.bridge_clock == "sync"
+        names = (channels.ROBOT_STATE, channels.TIME_SYNC) if sync else (channels.ROBOT_STATE,)
         transport = open_transport(cfg.lcm_url, key=key, sender=cfg.sender, clock="bridge",
-                                   subscribe=re.escape(cfg.channel_prefix + channels.ROBOT_STATE),
-                                   channel_prefix=cfg.channel_prefix)
+                                   subscribe=_channels(cfg.channel_prefix, *names), channel_prefix=cfg.channel_prefix)
     except TransportError as e:
         print(f"deploy: {e}", file=sys.stderr)
         return 1
+    # The bridge's clock: robot states and target times are stamped in it (docs/deployment.md).
+    clock = (BridgeClock(transport, cfg.bridge_sender, clock_offset_ms=cfg.clock_offset_ms) if sync
+             else RealClock(cfg.clock_offset_ms))
     feeds: list[Any] = []
     recorder = None
     runner = None
     try:
-        wrist = StreamFeed(wrist_url, "wrist")
+        wrist = StreamFeed(wrist_url, "wrist", clock=clock)
         feeds.append(wrist)
-        ego = StreamFeed(ego_url, "ego") if ego_url else None
+        ego = StreamFeed(ego_url, "ego", clock=clock) if ego_url else None
         if ego is not None:
             feeds.append(ego)
         if cfg.store:
             from egoguide.workstation.control.rollout import RolloutRecorder
 
             recorder = RolloutRecorder(cfg.store, rig=cfg.rig)
-        runner = PolicyRunner(policy, transport, RealClock(), wrist, ego, T_head, cfg, recorder)
+        runner = PolicyRunner(policy, transport, clock, wrist, ego, T_head, cfg, recorder)
         if recorder is not None:
             recorder.start(runner.task, {"policy": policy_info(policy, args.ckpt)})
         svc.install_signal_handlers()
-        svc.ready(f"policy {getattr(policy, 'kind', '?')} on {robot}, {cfg.rate_hz:g} Hz, bus {cfg.lcm_url}")
+        svc.ready(f"policy {getattr(policy, 'kind', '?')} on {robot}, {cfg.rate_hz:g} Hz, bus {cfg.lcm_url}, "
+                  + (f"clock synced to {cfg.bridge_sender!r}" if sync else "local clock"))
         runner.run(should_stop=lambda: svc.stopping, service=svc)
     except (RunnerConfigError, OSError) as e:
         print(f"deploy: {e}", file=sys.stderr)
@@ -259,3 +271,38 @@ def cmd_deploy_run(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     register_bridge(sub)
     register_deploy(sub)
+    register_deploy_replay(sub)
+
+
+def register_deploy_replay(sub: argparse._SubParsersAction) -> None:
+    """``egoguide deploy replay``: a recorded episode's action labels through the runner, bridge and
+    safety layer, on any robot backend (``workstation/control/replay.py``) — the first bring-up step on
+    a real arm: calibration, latency and the action convention, without any learning."""
+    from egoguide.workstation.control import replay
+
+    deploy = sub.choices["deploy"]
+    actions = next(a for a in deploy._actions if isinstance(a, argparse._SubParsersAction))
+    q = actions.add_parser("replay", help="replay a recorded episode's action chunks through the runner and bridge",
+                           description=replay.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    q.add_argument("--from", dest="replay_store", required=True, metavar="STORE", help="the store holding the episode")
+    q.add_argument("--episode", default="", help="episode id (egoguide dataset list); needed if the store holds several")
+    q.add_argument("--robot", default="sim", help="robot backend: sim, flexiv or ur (its camera defaults)")
+    q.add_argument("--config", "-c", metavar="FILE", help="runner TOML ([runner] table; see deploy/runner.example.toml)")
+    q.add_argument("--lcm", dest="lcm_url", help="LCM URL of the bridge's bus")
+    q.add_argument("--key-file", dest="key_file", help="the bridge's HMAC key file")
+    q.add_argument("--wrist-camera", dest="wrist_camera", help="wrist camera device URL (observation times)")
+    q.add_argument("--ego-camera", dest="ego_camera", help="fixed egocentric camera device URL")
+    q.add_argument("--ego-calibration", dest="ego_calibration", help="ego camera calibration with T_ref_cam")
+    q.add_argument("--record", dest="store", help="record the replay as a rollout into this store")
+    q.add_argument("--duration", dest="duration_s", type=float, help="seconds to run (default: until stopped)")
+    q.add_argument("--steps-per-inference", dest="steps_per_inference", type=int)
+    q.add_argument("--sim-link", default="127.0.0.1:7790",
+                   help="sim: where the bridge's sim robot publishes its world (robot-bridge --sim-link)")
+    q.set_defaults(func=cmd_deploy_replay, task=None)
+
+
+def cmd_deploy_replay(args: argparse.Namespace) -> int:
+    from urllib.parse import quote
+
+    args.ckpt = f"episode:{args.replay_store}" + (f"?id={quote(args.episode)}" if args.episode else "")
+    return cmd_deploy_run(args)

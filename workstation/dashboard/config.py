@@ -23,6 +23,7 @@ class DashboardConfig:
     episodes: int = 200  # newest episodes listed
     stats_interval_s: float = 10.0  # the statistics plot is redrawn at most this often
     max_clients: int = 32  # concurrent live connections; more are refused (503)
+    allowed_hosts: tuple[str, ...] = ()  # extra Host names it answers to (DNS name, proxy); see auth.HostCheck
 
     def __post_init__(self) -> None:
         host, sep, port = self.bind.rpartition(":")

@@ -20,7 +20,8 @@ def _encoder_args(q: argparse.ArgumentParser) -> None:
     q.add_argument("--encoder", action="append", default=[], metavar="NAME[=MODEL]",
                    help="encoder to use, repeatable: builtin, dinov2=/models/dinov2-small, clip=HUB_ID "
                         "(default: the config's guidance encoders, else builtin)")
-    q.add_argument("--config", "-c", help="workstation.toml: guidance settings from its [[consumers]] entry")
+    q.add_argument("--config", "-c", metavar="FILE",
+                   help="workstation.toml: guidance settings from its [[consumers]] entry")
     q.add_argument("--device", default="auto", help="encoder device: auto, cpu, cuda")
     q.add_argument("--allow-download", action="store_true",
                    help="let a hub id be downloaded into the local cache (off by default)")
@@ -28,20 +29,21 @@ def _encoder_args(q: argparse.ArgumentParser) -> None:
 
 def guidance_config(args: argparse.Namespace) -> Any:
     """The GuidanceConfig from --config (the guidance consumer's options) and --encoder overrides."""
-    from egoguide.workstation.guidance.config import EncoderSpec, GuidanceConfig
+    from egoguide.common.config import read_toml
+    from egoguide.workstation.guidance.config import ConfigError, EncoderSpec, GuidanceConfig
 
     opts: dict[str, Any] = {}
+    file = ""
     if getattr(args, "config", None):
-        import tomllib
-
-        data = tomllib.loads(Path(args.config).read_text())
+        file = str(args.config)
+        data = read_toml(file, ConfigError)
         for c in data.get("consumers", []):
             if c.get("factory") == FACTORY:  # the daemon passes [consumers.options]; accept inline keys too
                 opts = dict(c.get("options") or {k: v for k, v in c.items() if k != "factory"})
                 opts.pop("session", None)
         if "guidance" in data:
             opts.update(data["guidance"])
-    cfg = GuidanceConfig.from_dict(opts)
+    cfg = GuidanceConfig.from_dict(opts, file=file)
     if args.encoder:
         specs = []
         for e in args.encoder:
@@ -99,7 +101,7 @@ def add_coverage_parser(dataset_subparsers: argparse._SubParsersAction) -> argpa
                     "report the trace of the feature covariance per view and encoder (and the wrist-pose "
                     "spread); with --compare, the same for a second store and the change relative to the "
                     "first, plus a PNG of a shared PCA or t-SNE projection.")
-    q.add_argument("dir", help="store folder")
+    q.add_argument("--store", required=True, metavar="DIR", help="store folder")
     q.add_argument("--compare", metavar="DIR2", help="a second store to compare with (e.g. guided vs unguided)")
     q.add_argument("--task", help="only this task")
     q.add_argument("--session", help="only this session")
@@ -132,7 +134,7 @@ def cmd_coverage(args: argparse.Namespace) -> int:
         return 2
     feats: dict[str, dict[str, Any]] = {}
     poses: dict[str, Any] = {}
-    for d in [args.dir, *([args.compare] if args.compare else [])]:
+    for d in [args.store, *([args.compare] if args.compare else [])]:
         name = Path(d).resolve().name
         if name in feats:
             name = str(Path(d).resolve())
@@ -174,8 +176,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.set_defaults(func=cmd_info)
 
     q = gsub.add_parser("rebuild", help="rebuild the memories from a store's accepted episodes")
-    q.add_argument("store", help="store folder")
-    q.add_argument("memory_dir", help="memory folder (the guidance consumer's memory_dir)")
+    q.add_argument("--store", required=True, metavar="DIR", help="store folder")
+    q.add_argument("--out", "-o", dest="memory_dir", required=True, metavar="DIR",
+                   help="memory folder to write (the guidance consumer's memory_dir)")
     q.add_argument("--task", help="only this task")
     q.add_argument("--session", help="only this session")
     _encoder_args(q)
@@ -193,13 +196,13 @@ def cmd_encoders(args: argparse.Namespace) -> int:
         print(f"egoguide guidance encoders: {e}", file=sys.stderr)
         return 2
     img = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
-    for e in encs:
-        e.encode([img])
+    for enc in encs:
+        enc.encode([img])
         t0 = time.perf_counter()
         n = 8
-        e.encode([img] * n)
+        enc.encode([img] * n)
         dt = (time.perf_counter() - t0) / n
-        print(f"{e.label}: {e.describe()}  fingerprint {e.fingerprint}  {1 / dt:.1f} images/s (640x480)")
+        print(f"{enc.label}: {enc.describe()}  fingerprint {enc.fingerprint}  {1 / dt:.1f} images/s (640x480)")
     return 0
 
 

@@ -7,15 +7,19 @@ bad values with a message that names the key, so a typo in ``workstation.toml`` 
 from __future__ import annotations
 
 import dataclasses
-import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from egoguide.common.config import ConfigError as BaseConfigError
+from egoguide.common.config import from_dict as config_from_dict
+from egoguide.common.config import read_toml
+
 VIEWS = ("wrist", "head")
 
 
-class ConfigError(ValueError):
+class ConfigError(BaseConfigError):
     """A bad value in the guidance configuration."""
 
 
@@ -115,34 +119,17 @@ class GuidanceConfig:
 
     # ------------------------------------------------------------------------------------------
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> GuidanceConfig:
+    def from_dict(cls, d: Mapping[str, Any], table: str = "guidance", file: str = "") -> GuidanceConfig:
+        """From a ``[guidance]``-style table (the guidance consumer's options), through the common loader:
+        unknown keys and wrong types are refused naming the key. An encoder may be given by name alone."""
         d = dict(d)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ConfigError(f"guidance: unknown keys {sorted(unknown)} (known: {sorted(known)})")
-        if "encoders" in d:
-            encs = []
-            ekeys = {f.name for f in dataclasses.fields(EncoderSpec)}
-            for e in d["encoders"]:
-                if isinstance(e, str):
-                    e = {"name": e}
-                bad = set(e) - ekeys
-                if bad:
-                    raise ConfigError(f"guidance.encoders: unknown keys {sorted(bad)} (known: {sorted(ekeys)})")
-                encs.append(EncoderSpec(**e))
-            d["encoders"] = encs
-        if "views" in d:
-            d["views"] = tuple(d["views"])
-        try:
-            return cls(**d)
-        except TypeError as e:
-            raise ConfigError(f"guidance: {e}") from None
+        if isinstance(d.get("encoders"), list | tuple):
+            d["encoders"] = [{"name": e} if isinstance(e, str) else e for e in d["encoders"]]
+        return config_from_dict(cls, d, table=table, file=file, error=ConfigError)
 
     @classmethod
     def from_toml(cls, path: str | Path, section: str = "guidance") -> GuidanceConfig:
-        data = tomllib.loads(Path(path).read_text())
-        return cls.from_dict(data.get(section, {}))
+        return cls.from_dict(read_toml(path, ConfigError).get(section, {}), table=section, file=str(path))
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -45,9 +45,9 @@ def _hub_offline(offline: bool) -> Iterator[None]:
         return
     old_env = os.environ.get("HF_HUB_OFFLINE")
     os.environ["HF_HUB_OFFLINE"] = "1"
-    consts = None
+    consts: Any = None
     try:
-        import huggingface_hub.constants as consts  # type: ignore[no-redef]
+        import huggingface_hub.constants as consts
 
         old_const = consts.HF_HUB_OFFLINE
         consts.HF_HUB_OFFLINE = True

@@ -182,7 +182,7 @@ class TorchFeatureRows(RowStore):
         self._buf = torch.zeros((self.capacity, self.width), dtype=self.tdtype, device=self.device)
 
     def prepare(self, items: np.ndarray) -> Any:
-        q = NumpyFeatureRows.prepare(self, items)  # type: ignore[arg-type]
+        q = NumpyFeatureRows.prepare(self, items)  # type: ignore[arg-type]  # its checks, on self's width and dtype: not a subclass
         return self.torch.from_numpy(q).to(self.device, self.tdtype)
 
     def append(self, rows: np.ndarray) -> None:

@@ -83,7 +83,7 @@ class PoseRows(RowStore):
     dtype_name = "float64"  # as saved: world coordinates, exact
     _COLS = 8192  # columns per step: temporaries stay in cache
 
-    def __init__(self, scale_t: float, scale_r: float, origin: Sequence[float] = (0.0, 0.0, 0.0),
+    def __init__(self, scale_t: float, scale_r: float, origin: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0),
                  capacity: int = 1024) -> None:
         super().__init__(capacity)
         self.scale_t = float(scale_t)
@@ -170,10 +170,10 @@ class PoseMemory:
         self._cfg_scales = (scale_t, scale_r)
         self._pending: list[tuple[np.ndarray, str]] = []
         self.mem: KnnMemory | None = None
-        if self.fixed_scales:
-            self.mem = self._new_memory(float(scale_t), float(scale_r), (0.0, 0.0, 0.0))  # type: ignore[arg-type]
+        if scale_t is not None and scale_r is not None:  # fixed_scales
+            self.mem = self._new_memory(float(scale_t), float(scale_r), (0.0, 0.0, 0.0))
 
-    def _new_memory(self, st: float, sr: float, origin: Sequence[float]) -> KnnMemory:
+    def _new_memory(self, st: float, sr: float, origin: Sequence[float] | np.ndarray) -> KnnMemory:
         return KnnMemory(PoseRows(st, sr, origin), k=self.k, min_items=self.min_items, loo=self.loo,
                          name=self.name)
 
@@ -237,7 +237,7 @@ class PoseMemory:
 
     def clear(self) -> None:
         self._pending = []
-        self.mem = (self._new_memory(*self._cfg_scales, (0.0, 0.0, 0.0))  # type: ignore[arg-type]
+        self.mem = (self._new_memory(*self._cfg_scales, (0.0, 0.0, 0.0))  # type: ignore[arg-type]  # both set if fixed
                     if self.fixed_scales else None)
 
     def rescale(self, scale_t: float, scale_r: float) -> None:

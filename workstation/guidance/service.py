@@ -24,8 +24,8 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -102,7 +102,7 @@ class GuidanceService(FrameConsumer):
         if ctx is not None:
             self.ctx = ctx
             # The context names no session; the recorder behind recorder_state does (scope = "session").
-            rec = getattr(ctx.recorder_state, "__self__", None)
+            rec: Any = getattr(ctx.recorder_state, "__self__", None)
             if not self.session and isinstance(getattr(rec, "session", None), str):
                 self.session = rec.session
             root = getattr(ctx.store, "root", None)
@@ -202,8 +202,6 @@ class GuidanceService(FrameConsumer):
     def start_novelty(self, episode_id: str) -> Guidance | None:
         return self._start_guidance.get(episode_id)
 
-    def set_session(self, session: str) -> None:
-        self.session = session
 
     def wait_idle(self, timeout: float = 30.0) -> bool:
         """True once no frame and no episode is waiting (for tests and orderly shutdown)."""
@@ -230,8 +228,6 @@ class GuidanceService(FrameConsumer):
     def status_line(self) -> str:
         return f"{self.status()} | {self.engine.status_line()}"
 
-    def stats_dict(self) -> dict[str, Any]:
-        return asdict(self.stats)
 
     # -- scoring thread ----------------------------------------------------------------------------
     def _take(self) -> tuple[str, _Slot, bool] | None:
@@ -415,7 +411,8 @@ def _guidance(f: EdgeFrame, sc: GuidanceScores, *, latency_ms: float, recorder_s
 def _copy_episode(ep: Any, views: tuple[str, ...]) -> EpisodeData:
     """Own copies of an (already downsampled) episode's JPEGs and poses, safe after the view closes."""
     n = len(ep)
-    images = {v: [None if (b := ep.jpeg(v, i)) is None else bytes(b) for i in range(n)] for v in views}
+    images: dict[str, Sequence[bytes | np.ndarray | None]] = {
+        v: [None if (b := ep.jpeg(v, i)) is None else bytes(b) for i in range(n)] for v in views}
     return EpisodeData(id=str(ep.id), task=str(ep.task), t_ns=np.array(ep.t_ns, dtype=np.int64),
                        wrist_pose=np.array(ep.wrist_pose, dtype=float).reshape(n, 7), images=images,
                        session=str(getattr(ep, "session", "") or ""), rig=str(getattr(ep, "rig", "") or ""))

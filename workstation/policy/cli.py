@@ -33,13 +33,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("kind", choices=["base", "direct", "gerp"])
     p.add_argument("--data", required=True, help="store folder, LeRobot v3.0 folder, or synthetic:NAME?...")
-    p.add_argument("--out", required=True, help="run folder (checkpoints/, final/, metrics.csv, loss_curve.png)")
+    p.add_argument("--out", "-o", required=True, metavar="DIR", help="run folder (checkpoints/, final/, metrics.csv, loss_curve.png)")
     p.add_argument("--steps", type=int, default=30_000)
     p.add_argument("--base", help="gerp: the trained base run or checkpoint (frozen)")
     p.add_argument("--base-factory", help="gerp: an external base policy, 'package.module:callable'")
     p.add_argument("--base-kwargs", default="{}", help="gerp: JSON keyword arguments for --base-factory")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
-    p.add_argument("--config", help="a JSON PolicyConfig to start from (flags below override it)")
+    p.add_argument("--config", "-c", metavar="FILE",
+                   help="a PolicyConfig to start from, TOML (kind, [data], [model], [train]) or JSON (a saved "
+                        "config or a checkpoint's config.json); the flags below override it")
     g = p.add_argument_group("data")
     g.add_argument("--image-size", type=int, help="square model input (default 96; 224 for real data)")
     g.add_argument("--resize", choices=["pad", "stretch"])
@@ -52,8 +54,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "widths): for robots whose base frame is not the collection frame")
     g.add_argument("--workers", type=int, help="DataLoader workers per process (default 2)")
     g = p.add_argument_group("model")
-    g.add_argument("--encoder", choices=["conv", "dinov2", "clip"])
-    g.add_argument("--encoder-path", help="local folder / hub id of the frozen DINOv2 or CLIP encoder")
+    g.add_argument("--encoder", choices=["conv", "dinov2", "clip", "pretrained"])
+    g.add_argument("--encoder-path", help="local folder / hub id of the frozen DINOv2 or CLIP encoder, or the "
+                                          "folder of `egoguide sim pretrain-encoder` for --encoder pretrained")
     g.add_argument("--task-encoder", choices=["embedding", "clip"])
     g.add_argument("--task-model", help="local CLIP folder for --task-encoder clip")
     g.add_argument("--channels", help="wrist-view conv encoder channels, one stride-2 stage each, e.g. 32,64,128,128")
@@ -92,8 +95,7 @@ def build_config(args: argparse.Namespace):
 
     cfg = PolicyConfig(kind=args.kind)
     if args.config:
-        with open(args.config) as f:
-            cfg = PolicyConfig.from_dict(json.load(f))
+        cfg = PolicyConfig.load(args.config)
         cfg.kind = args.kind
     d, m, t = cfg.data, cfg.model, cfg.train
     t.steps = args.steps

@@ -7,10 +7,21 @@ the model and its data pipeline at inference time lives here, so a checkpoint fo
 from __future__ import annotations
 
 import dataclasses
+import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
+from egoguide.common.config import ConfigError, from_dict, read_toml
+
 POLICY_KINDS = ("base", "direct", "gerp")
+
+
+class PolicyConfigError(ConfigError):
+    """A bad policy config (in a file, or in a checkpoint's config.json)."""
+
+
 # Low-dimensional action layout per chunk step: relative translation (3), 6-D rotation (6), gripper (1).
 ACTION_DIM = 10
 
@@ -36,12 +47,18 @@ class DataConfig:
     hue: float = 0.02  # fraction of a full turn
     num_workers: int = 2
     stats_max_rows: int = 200_000  # rows kept (uniformly strided) for the quantiles
+    # frozen pretrained encoders: compute each frame's feature once (centre crop, no augmentation) and
+    # train from the cache, RUN/features/ (features.py); false runs the frozen encoder on every sample
+    feature_cache: bool = True
 
 
 @dataclass
 class ModelConfig:
-    encoder: Literal["conv", "dinov2", "clip"] = "conv"
+    encoder: Literal["conv", "dinov2", "clip", "pretrained"] = "conv"
     encoder_path: str | None = None  # local folder / hub id for the frozen pretrained encoders
+    # encoder = "pretrained": train the SceneEncoder too (end to end, for GPUs) instead of freezing it;
+    # frozen, its features are computed once per frame and cached (features.py)
+    encoder_finetune: bool = False
     conv_channels: tuple[int, ...] = (32, 64, 128, 128)  # one stride-2 stage each
     conv_refine: bool = False  # an extra 3x3 conv at the last stage
     # The egocentric (head) view's conv encoder, in Direct and GERP alike: lighter by default, since that
@@ -96,6 +113,9 @@ class TrainConfig:
     val_every: int = 0  # 0: steps / 10
     save_every: int = 0  # 0: steps / 10
     keep: int = 2  # checkpoints kept besides the final one
+    # also keep RUN/best/: the checkpoint with the lowest value of this validation metric (at each
+    # validation); "" keeps none. val_action_mse is the sampled chunk's error, val_loss the FM loss
+    select: Literal["", "val_action_mse", "val_loss"] = ""
     log_every: int = 10
     val_batches: int = 8
     # GERP (paper eq. 3 and its curriculum): lambda_act is 0 for the warm-up, ramps linearly to 1, then 1
@@ -129,18 +149,29 @@ class PolicyConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    def validate(self) -> None:
+        if self.kind not in POLICY_KINDS:
+            raise ValueError(f"kind must be one of {', '.join(POLICY_KINDS)}, not {self.kind!r}")
+
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> PolicyConfig:
-        return cls(kind=d.get("kind", "base"), data=_load(DataConfig, d.get("data", {})),
-                   model=_load(ModelConfig, d.get("model", {})), train=_load(TrainConfig, d.get("train", {})))
+    def from_dict(cls, d: Mapping[str, Any], file: str = "") -> PolicyConfig:
+        """From ``to_dict``'s output (a checkpoint's ``config.json``) or a TOML file's tables, through the
+        common loader: unknown keys and wrong types are refused naming the key (JSON lists become tuples)."""
+        return from_dict(cls, d, file=file, error=PolicyConfigError)
 
-
-def _load(cls: type, d: dict[str, Any]) -> Any:
-    """Build a dataclass from a dict, ignoring unknown keys (a newer checkpoint) and restoring tuples."""
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    kw = {}
-    for k, v in d.items():
-        if k not in names:
-            continue
-        kw[k] = tuple(v) if isinstance(v, list) else v
-    return cls(**kw)
+    @classmethod
+    def load(cls, path: str | Path) -> PolicyConfig:
+        """A PolicyConfig file: TOML (``kind``, ``[data]``, ``[model]``, ``[train]``), or JSON, either a
+        saved ``to_dict`` or a checkpoint's ``config.json`` (whose ``config`` is used)."""
+        p = Path(path)
+        if p.suffix != ".json":
+            return cls.from_dict(read_toml(p, PolicyConfigError), str(p))
+        try:
+            d = json.loads(p.read_text())
+        except (OSError, ValueError) as e:
+            raise PolicyConfigError(f"{p}: cannot read the JSON config: {e}", file=str(p)) from None
+        if isinstance(d, dict) and "format" in d and isinstance(d.get("config"), dict):
+            d = d["config"]  # a checkpoint's config.json: format, kind, config, tasks, ...
+        if not isinstance(d, dict):
+            raise PolicyConfigError(f"{p}: a PolicyConfig must be a JSON object", file=str(p))
+        return cls.from_dict(d, str(p))

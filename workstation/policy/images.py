@@ -67,7 +67,7 @@ def prepare_image(img: np.ndarray, size: int, resize: str = "pad", aug: ImageAug
     out = _resize(np.ascontiguousarray(img), size, resize)
     if rng is None or not (aug.brightness or aug.contrast or aug.saturation or aug.hue):
         return out
-    x = out.astype(np.float32)
+    x: np.ndarray = out.astype(np.float32)
     if aug.brightness:
         x *= rng.uniform(1 - aug.brightness, 1 + aug.brightness)
     if aug.contrast:

@@ -26,7 +26,6 @@ import io
 import json
 import struct
 import zlib
-from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -189,7 +188,8 @@ def scan(buf: memoryview, stop_at_index: bool = True) -> ScanResult:
 
 def pack_index(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> bytes:
     bio = io.BytesIO()
-    np.savez(bio, **arrays)  # uncompressed: the arrays are small and loading must be quick
+    np.savez(bio, **arrays)  # type: ignore[arg-type]  # numpy's stub matches **arrays to allow_pickle too
+    # (uncompressed: the arrays are small and loading must be quick)
     mj = json_payload(meta)
     return struct.pack("<I", len(mj)) + mj + bio.getvalue()
 
@@ -233,12 +233,6 @@ def read_index(mm: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     if rec.type != INDEX:
         raise RecordError("the trailer does not point at the index record")
     return unpack_index(rec.payload)
-
-
-def iter_frames(records: list[Record]) -> Iterator[FrameRecord]:
-    for r in records:
-        if r.type == FRAME:
-            yield unpack_frame(r.payload, r.payload_off)
 
 
 # ---- from frame records to the arrays of the INDEX record -------------------------------------

@@ -7,14 +7,13 @@ import contextlib
 import io
 import json
 import shutil
-import subprocess
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
 from egoguide.cli.main import main
+from egoguide.hw.testing import verify_unit
 
 ROOT = Path(__file__).resolve().parents[3]
 EXAMPLE = ROOT / "deploy" / "robot-bridge.example.toml"
@@ -57,7 +56,7 @@ def test_bad_config_names_the_key(tmp_path):
     cfg = tmp_path / "bridge.toml"
     cfg.write_text('[safety]\nmax_speed_ms = 0.3\n')
     r = egoguide("robot-bridge", "check", "--config", str(cfg))
-    assert r.returncode == 2 and "unknown key(s) max_speed_ms" in r.stderr
+    assert r.returncode == 2 and "[safety] unknown key 'max_speed_ms'" in r.stderr
     cfg.write_text('[bridge]\nhold_after_s = 0.5\nstop_after_s = 0.2\n')
     r = egoguide("robot-bridge", "check", "--config", str(cfg))
     assert r.returncode == 2 and "hold_after_s <= stop_after_s" in r.stderr
@@ -68,10 +67,10 @@ def test_bad_config_names_the_key(tmp_path):
 
 def test_keygen_writes_a_private_key_the_bridge_accepts(tmp_path):
     key = tmp_path / "robot.key"
-    r = egoguide("robot-bridge", "keygen", str(key))
+    r = egoguide("robot-bridge", "keygen", "--out", str(key))
     assert r.returncode == 0, r.stderr
     assert key.stat().st_mode & 0o077 == 0
-    assert egoguide("robot-bridge", "keygen", str(key)).returncode == 1  # never overwritten by accident
+    assert egoguide("robot-bridge", "keygen", "--out", str(key)).returncode == 1  # never overwritten by accident
     r = egoguide("robot-bridge", "check", "--config", str(EXAMPLE), "--robot", "ur", "--key-file", str(key))
     assert r.returncode == 0 and json.loads(r.stdout)["key"] == "set"
     key.chmod(0o644)
@@ -86,7 +85,7 @@ def test_missing_vendor_sdk_is_a_clear_start_error(tmp_path):
     except ImportError:
         pass
     key = tmp_path / "robot.key"
-    egoguide("robot-bridge", "keygen", str(key))
+    egoguide("robot-bridge", "keygen", "--out", str(key))
     r = egoguide("robot-bridge", "run", "--config", str(EXAMPLE), "--robot", "flexiv", "--key-file", str(key),
                  "--lcm", "memq://")
     assert r.returncode == 1 and "pip install flexivrdk" in r.stderr
@@ -98,11 +97,4 @@ def test_systemd_unit_verifies(tmp_path):
     for want in ("Type=notify", "WatchdogSec=", "Restart=on-failure", "StateDirectory=", "NoNewPrivileges=yes",
                  "ProtectSystem=strict", "robot-bridge run --config"):
         assert want in text
-    # verify needs ExecStart to exist: point it at this checkout's entry point
-    exe = Path(sys.executable).with_name("egoguide")
-    unit = tmp_path / UNIT.name
-    unit.write_text(text.replace("/opt/egoguide/.venv/bin/egoguide", str(exe)))
-    r = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60,
-                       cwd=tmp_path)
-    problems = [x for x in r.stderr.splitlines() if UNIT.name in x or "Unknown" in x]
-    assert r.returncode == 0 and not problems, r.stderr
+    assert not verify_unit(UNIT, tmp_path)

@@ -21,6 +21,7 @@ import pytest
 from egoguide.common.service import Notifier, Service
 from egoguide.hw.robot import RobotError
 from egoguide.hw.robot.flexiv import FlexivRobot
+from egoguide.hw.testing import wait_until
 from egoguide.protocol import channels
 from egoguide.protocol.messages import RobotCommand, RobotState, RobotTarget
 from egoguide.protocol.transport.lcm import LcmTransport
@@ -82,11 +83,8 @@ class Rig:
         return np.array(self.robot.get_state().tcp_pose.position)
 
     def wait(self, cond, timeout=2.0, what="condition"):
-        end = time.monotonic() + timeout
-        while not cond():
-            if time.monotonic() > end:
-                raise AssertionError(f"timed out waiting for {what}; bridge: {self.bridge.status_line()}")
-            time.sleep(0.005)
+        if not wait_until(cond, timeout, step=0.005):
+            raise AssertionError(f"timed out waiting for {what}; bridge: {self.bridge.status_line()}")
 
     def last_state(self) -> RobotState:
         got = [r.msg for r in self.state_rx.drain(0.05) if isinstance(r.msg, RobotState)]

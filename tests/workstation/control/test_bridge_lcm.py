@@ -9,15 +9,12 @@ from __future__ import annotations
 
 import os
 import re
-import signal
-import socket
-import subprocess
-import sys
 import time
 
 import numpy as np
 import pytest
 
+from egoguide.hw.testing import EGOGUIDE, ServiceProcess
 from egoguide.protocol import channels
 from egoguide.protocol.auth import generate_key
 from egoguide.protocol.messages import RobotCommand, RobotState, RobotTarget
@@ -25,20 +22,6 @@ from egoguide.protocol.transport import open_transport
 from egoguide.protocol.types import Pose
 
 pytestmark = pytest.mark.lcm
-
-
-def _read_notify(sock: socket.socket, want: str, timeout: float) -> list[str]:
-    lines: list[str] = []
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        sock.settimeout(max(0.01, end - time.monotonic()))
-        try:
-            lines += sock.recv(4096).decode().split("\n")
-        except TimeoutError:
-            break
-        if any(re.search(want, x) for x in lines):
-            return lines
-    raise AssertionError(f"no notify line matching {want!r}; got {lines}")
 
 
 def _states(rx, timeout=0.3) -> list[RobotState]:
@@ -50,20 +33,15 @@ def test_bridge_process_over_udpm(tmp_path):
     url = f"udpm://239.255.76.67:{port}?ttl=0"
     keyfile = tmp_path / "robot.key"
     key = generate_key(keyfile)
-    nsock_path = str(tmp_path / "notify.sock")
-    nsock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    nsock.bind(nsock_path)
-    env = {**os.environ, "NOTIFY_SOCKET": nsock_path, "WATCHDOG_USEC": "1000000"}
-    env.pop("WATCHDOG_PID", None)
-    proc = subprocess.Popen([sys.executable, "-m", "egoguide.cli.main", "robot-bridge", "run", "--robot", "sim",
-                             "--lcm", url, "--key-file", str(keyfile), "--state-dir", str(tmp_path / "state")],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = ServiceProcess(EGOGUIDE + ["robot-bridge", "run", "--robot", "sim", "--lcm", url, "--key-file", str(keyfile),
+                                      "--state-dir", str(tmp_path / "state")], tmp_path, "bridge",
+                          watchdog_usec=1_000_000)
     runner = open_transport(url, key=key, sender="policy-runner", clock="bridge",
                             subscribe=re.escape(channels.ROBOT_STATE))
     intruder = open_transport(url, sender="intruder", subscribe=None)  # no key
     try:
-        lines = _read_notify(nsock, r"^READY=1", 30)
-        assert any(x.startswith("STATUS=sim connected") for x in lines)
+        proc.wait_ready(30)
+        proc.wait_for("STATUS=sim connected", 1)
         s0 = _states(runner)[-1]
         assert s0.mode == "idle"
         p0 = np.array(s0.tcp_pose.position)
@@ -89,17 +67,12 @@ def test_bridge_process_over_udpm(tmp_path):
         time.sleep(0.4)
         s = _states(runner)[-1]
         assert s.mode == "stopped" and "watchdog" in s.faults
-        lines = _read_notify(nsock, r"^STATUS=stopped .*1 refused", 5)
-        assert "WATCHDOG=1" in lines
+        proc.wait_for(r"STATUS=stopped .*1 refused", 5)
+        assert "WATCHDOG=1" in proc.notify.lines
         assert (tmp_path / "state" / "bridge-status.json").exists()
-        proc.send_signal(signal.SIGTERM)
-        rc = proc.wait(10)
-        assert rc == 0, proc.stderr.read()[-3000:]
-        _read_notify(nsock, r"^STOPPING=1", 2)
+        assert proc.stop(timeout=10) == 0, proc.tail()
+        proc.wait_for("STOPPING=1", 2)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(5)
+        proc.close()
         runner.close()
         intruder.close()
-        nsock.close()

@@ -44,7 +44,7 @@ def test_head_pose_comes_from_the_ego_camera_calibration(tmp_path):
     from egoguide.cli.main import main
 
     out = tmp_path / "ego.json"
-    assert main(["sim", "ego-calibration", str(out), "--ego-setting", "2"]) == 0
+    assert main(["sim", "ego-calibration", "--out", str(out), "--ego-setting", "2"]) == 0
     T = head_pose_from_calibration(str(out))
     eye, tgt = EGO_SETTINGS[2]
     assert np.allclose(T, look_at(np.array(eye), np.array(tgt)))

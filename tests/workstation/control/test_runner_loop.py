@@ -10,9 +10,10 @@ import re
 
 import numpy as np
 import pytest
-from deploy_support import Rig, one_thread, tiny_policies
+from deploy_support import Rig, tiny_policies
 
 from egoguide.common.geometry import pose_to_matrix, relative
+from egoguide.hw.testing import one_thread
 from egoguide.protocol import channels
 from egoguide.protocol.messages import RobotCommand
 from egoguide.protocol.transport.lcm import LcmTransport

@@ -86,7 +86,7 @@ def test_dataset_coverage_command(two_stores, tmp_path, capsys):
     from egoguide.cli.main import main
 
     png = tmp_path / "cov.png"
-    rc = main(["dataset", "coverage", str(two_stores / "unguided"), "--compare", str(two_stores / "guided"),
+    rc = main(["dataset", "coverage", "--store", str(two_stores / "unguided"), "--compare", str(two_stores / "guided"),
                "--plot", str(png), "--json", "--rate", "10"])
     assert rc == 0
     rows = json.loads(capsys.readouterr().out)
@@ -96,7 +96,7 @@ def test_dataset_coverage_command(two_stores, tmp_path, capsys):
         assert u["items"] == g["items"] == 5 * 15
         assert g["trace"] > u["trace"] and g["change_pct"] > 10
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    rc = main(["dataset", "coverage", str(two_stores / "guided")])
+    rc = main(["dataset", "coverage", "--store", str(two_stores / "guided")])
     out = capsys.readouterr().out
     assert rc == 0 and "cov. trace" in out and "encoders: builtin" in out and "wrist.builtin" in out
 
@@ -105,7 +105,7 @@ def test_guidance_rebuild_and_info_commands(two_stores, tmp_path, capsys):
     from egoguide.cli.main import main
 
     mem = tmp_path / "mem"
-    assert main(["guidance", "rebuild", str(two_stores / "guided"), str(mem)]) == 0
+    assert main(["guidance", "rebuild", "--store", str(two_stores / "guided"), "--out", str(mem)]) == 0
     assert "rebuilt from 5 episodes" in capsys.readouterr().out
     assert main(["guidance", "info", str(mem)]) == 0
     out = capsys.readouterr().out

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from guidance_scenes import episode_frames, habitual_layout, novel_layout
 
+from egoguide.hw.testing import wait_until
 from egoguide.protocol import Guidance
 from egoguide.workstation.guidance import EncoderSpec, GuidanceConfig, GuidanceEngine
 from egoguide.workstation.guidance.service import GuidanceService, create
@@ -32,15 +33,6 @@ class Clock:
         return self.t
 
 
-def wait_for(pred, timeout=10.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return False
-
-
 def test_newest_frame_only_and_rate_limit(rng):
     got: list[tuple[str, Guidance]] = []
     svc = GuidanceService(cfg(rate_hz=2.0), publish=lambda rig, g: got.append((rig, g)))
@@ -51,7 +43,7 @@ def test_newest_frame_only_and_rate_limit(rng):
         for f in frames:  # 30 frames offered in a burst
             svc.offer_frame("edge-1", f)
         offer_s = time.perf_counter() - t0
-        assert wait_for(lambda: len(got) >= 1)
+        assert wait_until(lambda: len(got) >= 1)
         time.sleep(0.2)
         assert len(got) == 1  # at 2 Hz only one frame is scored in this time: the newest of the burst
         assert got[0][1].frame_index == frames[-1].index or svc.stats.superseded >= 28
@@ -74,10 +66,10 @@ def test_stale_frames_are_dropped_not_scored(rng):
         with svc._cv:  # hold the worker off while the frame ages past the limit
             svc.offer_frame("edge-1", f)
             clock.t += 600_000_000
-        assert wait_for(lambda: svc.stats.stale == 1)
+        assert wait_until(lambda: svc.stats.stale == 1)
         assert got == [] and svc.stats.scored == 0
         svc.offer_frame("edge-1", replace(f, index=2))
-        assert wait_for(lambda: len(got) == 1) and got[0].frame_index == 2
+        assert wait_until(lambda: len(got) == 1) and got[0].frame_index == 2
     finally:
         svc.stop()
 
@@ -186,14 +178,14 @@ def test_a_failing_publish_or_bad_frame_does_not_stop_the_loop(rng):
     svc.start()
     try:
         svc.offer_frame("edge-1", fr[0])
-        assert wait_for(lambda: len(calls) == 1)
+        assert wait_until(lambda: len(calls) == 1)
         bad = replace(fr[1], wrist_image=replace(fr[1].wrist_image, data=b"\xff\xd8garbage"))
         svc.offer_frame("edge-1", bad)
-        assert wait_for(lambda: len(calls) == 2)
+        assert wait_until(lambda: len(calls) == 2)
         assert "undecodable" in calls[1].status and calls[1].wrist_novelty is None
         svc.episode_accepted(object())  # not an episode: counted, nothing else happens
         svc.offer_frame("edge-1", fr[2])
-        assert wait_for(lambda: len(calls) == 3) and svc.wait_idle(10)
+        assert wait_until(lambda: len(calls) == 3) and svc.wait_idle(10)
         assert svc.stats.publish_errors == 1 and svc.stats.episodes_failed == 1 and svc.stats.published == 2
     finally:
         svc.stop()
@@ -204,7 +196,7 @@ def test_factory_builds_from_a_config_table(tmp_path):
     assert svc.config.rate_hz == 4 and svc.session == "s9" and svc.engine.encoders[0].name == "builtin"
     from egoguide.workstation.guidance import ConfigError
 
-    with pytest.raises(ConfigError, match="unknown keys"):
+    with pytest.raises(ConfigError, match=r"\[guidance\] unknown key 'rate'"):
         create(encoders=["builtin"], rate=4)
 
 
@@ -216,8 +208,8 @@ def test_start_novelty_lookup_by_time(rng):
     try:
         for f in fr:
             svc.offer_frame("r", f)
-            assert wait_for(lambda n=len(got): len(got) > n or svc.stats.superseded > 0)
-        assert wait_for(lambda: svc.wait_idle(1))
+            assert wait_until(lambda n=len(got): len(got) > n or svc.stats.superseded > 0)
+        assert wait_until(lambda: svc.wait_idle(1))
         g = svc.novelty_at("r", fr[1].t_ns + 10_000_000)
         assert g is not None and g.frame_index in {f.index for f in fr}
         assert np.isclose(g.frame_t_ns, fr[1].t_ns, atol=60_000_000) or svc.stats.superseded > 0

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from policy_support import collate_all, one_thread, tiny_cfg, write_store
+from policy_support import collate_all, tiny_cfg, write_store
 from torch.utils.data import DistributedSampler
 
+from egoguide.hw.testing import one_thread
 from egoguide.workstation.policy import actions as A
 from egoguide.workstation.policy.config import DataConfig
 from egoguide.workstation.policy.dataset import (

@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from policy_support import collate_all, one_thread, tiny_cfg
+from policy_support import collate_all, tiny_cfg
 
+from egoguide.hw.testing import one_thread
 from egoguide.workstation.policy.checkpoint import load_model
 from egoguide.workstation.policy.dataset import PolicyDataset, load_frames
 from egoguide.workstation.policy.models.policy import masked_mse

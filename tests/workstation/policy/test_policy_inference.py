@@ -6,8 +6,9 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from policy_support import one_thread, tiny_cfg
+from policy_support import tiny_cfg
 
+from egoguide.hw.testing import one_thread
 from egoguide.protocol.types import Pose
 from egoguide.workstation.policy import actions as A
 from egoguide.workstation.policy import load_policy

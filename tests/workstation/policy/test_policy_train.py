@@ -10,9 +10,10 @@ import sys
 
 import numpy as np
 import pytest
-from policy_support import one_thread, tiny_cfg
+from policy_support import tiny_cfg
 from safetensors.torch import load_file
 
+from egoguide.hw.testing import one_thread
 from egoguide.workstation.policy.train import Trainer
 
 WRIST = "synthetic:wrist?episodes=2&length=12&size=16"

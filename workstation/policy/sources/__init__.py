@@ -79,7 +79,7 @@ def open_source(spec: str | Path) -> EpisodeSource:
         import importlib
 
         module, _, cls = SPEC_SOURCES[prefix].partition(":")
-        return getattr(importlib.import_module(module), cls).from_spec(s)  # type: ignore[no-any-return]
+        return getattr(importlib.import_module(module), cls).from_spec(s)
     path, _, query = s.partition("?")
     root = Path(path).expanduser()
     if not root.exists():
@@ -95,9 +95,10 @@ def open_source(spec: str | Path) -> EpisodeSource:
         from urllib.parse import parse_qsl
 
         opts = dict(parse_qsl(query))
-        unknown = set(opts) - {"status", "task", "fps"}
+        unknown = set(opts) - {"status", "task", "fps", "fragments"}
         if unknown:
-            raise ValueError(f"unknown store option(s) {sorted(unknown)} in {s!r} (status, task, fps)")
+            raise ValueError(f"unknown store option(s) {sorted(unknown)} in {s!r} (status, task, fps, fragments)")
         return StoreSource(root, status=opts.get("status", "accepted"), task=opts.get("task"),
-                           fps=float(opts["fps"]) if "fps" in opts else None)
+                           fps=float(opts["fps"]) if "fps" in opts else None,
+                           fragments=opts.get("fragments", "0").lower() in ("1", "true", "yes"))
     raise ValueError(f"{root} is neither a LeRobot v3.0 dataset (meta/info.json) nor an EgoGuide store")

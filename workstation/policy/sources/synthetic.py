@@ -124,7 +124,9 @@ class SyntheticSource:
             raise ValueError(f"unknown view {view!r}")
         if self.jpeg:
             ok, buf = cv2.imencode(".jpg", img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
-            img = cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1]
+            dec = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+            assert dec is not None  # the JPEG just encoded
+            img = dec[:, :, ::-1]
         return np.ascontiguousarray(img)
 
     # --- internals ---------------------------------------------------------------------------------

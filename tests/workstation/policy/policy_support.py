@@ -1,9 +1,8 @@
-"""Helpers shared by the tests/test_policy_*.py files: tiny configurations, a real store written from
-the synthetic episode source, one-batch collation."""
+"""Helpers shared by the tests/workstation/policy/test_policy_*.py files: tiny configurations, a real
+store written from the synthetic episode source, one-batch collation."""
 
 from __future__ import annotations
 
-import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -24,17 +23,6 @@ def tiny_cfg(steps: int = 20, image: int = 16, **train) -> PolicyConfig:
                           state_hidden=32, task_dim=8, time_dim=32, gate_hidden=32, residual_hidden=0,
                           residual_blocks=0),
         train=TrainConfig(**t))
-
-
-@contextlib.contextmanager
-def one_thread():
-    """The suite shares two cores: intra-op threads only spin against other processes."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
 
 
 def collate_all(ds, n: int | None = None) -> dict:
