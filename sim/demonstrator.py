@@ -255,6 +255,7 @@ class ScriptedDemonstrator:
         st, rng = self.style, self.rng
         b = world.body(sg.obj)
         cont = world.body(sg.container)
+        assert b.grasp is not None  # _plan places only the object held
         T_obj_tool = np.linalg.inv(b.grasp)  # tool pose relative to the object
         # Where the object should go: over the container's centre (plus a small aiming error), its
         # long axis along the container's for objects that need it, a little above the floor/rim.
@@ -487,7 +488,7 @@ class Collector:
         self.images = images
         self.image_size = image_size
         self.demo = demonstrator or ScriptedDemonstrator()
-        self.starts = starts or (GuidedStarts(score_fn) if mode == "guided" else UnguidedStarts())  # type: ignore[arg-type]
+        self.starts = starts or (GuidedStarts(score_fn) if mode == "guided" else UnguidedStarts())  # type: ignore[arg-type]  # guided: score_fn checked above
         self.pre_s, self.post_s, self.max_episode_s = pre_s, post_s, max_episode_s
         self.habit = Habit.draw(self.world, np.random.default_rng([seed, 7]))
 

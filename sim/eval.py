@@ -1,6 +1,6 @@
 """Evaluation in simulation: success rate and task-progress score over randomised layouts.
 
-    egoguide eval --ckpt runs/gerp --ckpt runs/base --task occluded --trials 20 --seed 0 --json out.json
+    egoguide eval --ckpt runs/gerp --ckpt runs/base --task occluded --trials 20 --seed 0 --out out.json
 
 The paper's protocol (appendix, Task Details and Deployment), in the simulated cell:
 
@@ -82,7 +82,7 @@ class EvalConfig:
     ego_setting: int = 1  # which fixed egocentric camera placement
     control_hz: float = 50.0  # the bridge's control rate for the simulated arm
     rate_hz: float = 10.0
-    steps_per_inference: int = 1
+    steps_per_inference: int = 0  # 0: runner.execution_horizon (half the policy's chunk: 4 ticks of 16 steps)
     inference_latency_s: float = 0.03  # simulated time one policy call takes
     action_latency_s: float = 0.0
     exec_margin_s: float = 0.01

@@ -75,7 +75,7 @@ class OraclePolicy:
                 demo.act(world, 1.0 / self.fps)
                 self._t_ns += step_ns
             ahead = copy.deepcopy(demo)
-            ahead._plan = lambda _w: []  # type: ignore[method-assign]  # look ahead along this plan only
+            ahead._plan = lambda world: []  # type: ignore[method-assign]  # look ahead along this plan only
             for _ in range(max(0, self.offset - 1)):
                 ahead.act(world, 1.0 / self.fps)
             poses, widths = [], []
@@ -107,7 +107,7 @@ def open_oracle(spec: str, *, link: str, task: str = "", seed: int = 0, max_spee
     from egoguide.sim import World
     from egoguide.sim.link import SimStateSubscriber
 
-    host, _, port = link.rpartition(":")
+    host, _sep, port = link.rpartition(":")
     sub = SimStateSubscriber((host or "127.0.0.1", int(port)))
     first = sub.poll(5.0)
     if first is None:

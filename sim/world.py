@@ -19,6 +19,16 @@ Grasping is kinematic: when the fingers close on a graspable object that lies be
 tolerances of position and of alignment with the closing direction), it attaches to the tool and
 follows it; opening releases it and it drops onto whatever is below (a container's floor, its rim,
 the table, or off the table onto the floor, where it is lost).
+
+The finger pads are compliant (``WorldConfig.grasp_squeeze_m``, 3 mm: soft pads of about 1.5 mm
+compliance each, as UMI-style TPU fingers and rubber-padded parallel grippers have): a grip holds once
+the fingers are closed to within that much of the object's size, not only at or below it. This is what
+a real rig can reproduce: an encoder on a gripper holding a 40 mm cube reads the saturated width, a
+little above 40 mm (the recorded labels hold 40.2–41.6 mm), so a policy that copies its labels commands
+that width, never less; a grasp that demanded the fingers at or below the object's size could only be
+reached by commands no demonstration contains. Opening lets go past ``release_margin_m`` (4 mm) above
+the object's size, so a grip taken within the squeeze tolerance is not released by the same command.
+The tolerance is a property of the gripper, the same for every method and every data set.
 """
 
 from __future__ import annotations
@@ -199,6 +209,10 @@ class WorldConfig:
     occlusion_period_s: float = 3.0
     occlusion_duty: float = 0.5
     out_of_area_s: float = 5.0
+    # The finger pads' compliance: a grip holds once the fingers are within this of the object's size
+    # (module docstring); opening beyond release_margin_m above the size lets go.
+    grasp_squeeze_m: float = 0.003
+    release_margin_m: float = 0.004
     head_sway_m: float = 0.008
     head_jitter_deg: float = 0.8
 
@@ -390,8 +404,8 @@ class World:
             b.grip_extent = extent_along(b.spec, b.pose[:3, :3], R[:, 0])
             self.width = b.grip_extent
         else:
-            c = self._by_name[last_place] if last_place else None
-            xy = c.pose[:2, 3] if c is not None else HAND_HOME[:2]
+            last = self._by_name[last_place] if last_place else None
+            xy = last.pose[:2, 3] if last is not None else HAND_HOME[:2]
             p = np.array([xy[0] + rng.normal(0, 0.03), xy[1] + rng.normal(0, 0.03), rng.uniform(0.12, 0.2)])
             psi = math.pi / 2 + rng.normal(0, 0.3)
             self.tool = pose(tool_rotation(psi, math.radians(20) if self.mode == "hand" else 0.0), p)
@@ -531,7 +545,7 @@ class World:
         new = prev + float(np.clip(cmd - prev, -step, step))
         held = self.held
         if held is not None:
-            if cmd > held.grip_extent + 0.004:  # opening: let go
+            if cmd > held.grip_extent + self.config.release_margin_m:  # opening: let go
                 held.held = False
                 held.grasp = None
                 self._start_fall(held)
@@ -542,7 +556,7 @@ class World:
             if b is not None:
                 b.held = True
                 b.grasp = np.linalg.inv(self.tool) @ b.pose
-                new = b.grip_extent
+                new = max(new, b.grip_extent)  # the fingers stop at the object, never inside it
         self.width = new
 
     def _graspable(self, w_prev: float, w_new: float) -> Body | None:
@@ -561,8 +575,8 @@ class World:
             e = extent_along(b.spec, b.pose[:3, :3], xt)
             if abs(c[0]) + e / 2 > w_prev / 2 + 0.006 or e > MAX_WIDTH:
                 continue  # not between the fingers (or a finger would land on it)
-            if w_new > e:
-                continue  # not touching yet
+            if w_new > e + self.config.grasp_squeeze_m:
+                continue  # the pads do not touch it yet
             v = b.pose[:3, :3].T @ xt
             if b.spec.shape == CYLINDER:
                 aligned = abs(float(v[0])) <= math.sin(math.radians(GRASP_ALIGN_DEG))

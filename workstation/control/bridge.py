@@ -12,11 +12,18 @@ It subscribes to ``RobotCommand`` (timed absolute targets from the policy runner
 2. Accepted targets are clipped (``safety.clip_target``: gripper range, workspace box and table
    floor, per-step and per-second translation/rotation limits) and form a trajectory from the
    current setpoint, interpolated (linear + SLERP) at each control cycle, then rate-limited again
-   (``safety.rate_limit``) so nothing, not even a resume after a stop, jumps.
+   (``safety.rate_limit``) so nothing, not even a resume after a stop, jumps. ``Robot.send_target``
+   means "be at this pose by t", so the cycle at ``now`` sends the trajectory's pose at
+   ``now + period`` with that due time: the arm is where the trajectory says when the trajectory says
+   (sampling at ``now`` would leave it one control period behind every command, which a runner that
+   re-anchors each relative chunk on the measured pose turns into covering only part of every chunk).
 3. The watchdog: when no fresh command has arrived for ``hold_after_s`` (or the last command's
    deadline passed) the bridge holds the last safe setpoint; after ``stop_after_s`` it stops the
    robot. Defaults, 0.15 s and 0.2 s, are 1.5 and 2 periods of the 10 Hz runner.
 4. ``mode = "estop"`` stops the robot and latches until ``reset``; ``stop`` stops, ``hold`` holds.
+5. Time sync: ``TimeSyncRequest`` on the bus (the time-sync channel) is answered with this clock, so a
+   runner on another host can read the clock every target time and ``RobotState.t_ns`` is on
+   (``clock.BridgeClock``). The reply carries our sender id, which the runner checks.
 
 Everything counted is in ``STATUS=`` (systemctl status), in ``RobotState.clipped/refused/faults``,
 and, with ``--state-dir``, in ``bridge-status.json``.
@@ -29,28 +36,29 @@ import json
 import logging
 import os
 import time
-import tomllib
 from collections import Counter
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from egoguide.common.config import ConfigError, check_tables, read_toml
+from egoguide.common.config import from_dict as config_from_dict
 from egoguide.common.geometry import interpolate_pose
 from egoguide.common.service import Service
 from egoguide.hw.robot import Robot, RobotConfigError, RobotError, robot_class
-from egoguide.hw.robot.base import ArmState, config_from_dict
+from egoguide.hw.robot.base import ArmState
 from egoguide.protocol import channels
 from egoguide.protocol.auth import ReplayWindow, load_key
+from egoguide.protocol.clocksync import TimeSyncServer
 from egoguide.protocol.errors import ReplayError
-from egoguide.protocol.messages import Heartbeat, RobotCommand, RobotState
+from egoguide.protocol.messages import Heartbeat, RobotCommand, RobotState, TimeSyncReply, TimeSyncRequest
 from egoguide.protocol.transport.base import Received, Transport
 from egoguide.protocol.transport.common import TransportError
 from egoguide.protocol.types import Pose
 from egoguide.workstation.control.safety import (
-    SafetyConfigError,
     SafetyLimits,
     Setpoint,
     check_command_times,
@@ -64,8 +72,8 @@ MODES_STOPPED = ("idle", "stopped", "estop", "fault")
 TRANSPORT_GIVE_UP_S = 5.0  # a transport failing this long ends the process (systemd restarts it)
 
 
-class BridgeConfigError(ValueError):
-    pass
+class BridgeConfigError(ConfigError):
+    """A bad robot-bridge config or setup (the common ``ConfigError``, so callers may catch either)."""
 
 
 @dataclass(frozen=True)
@@ -102,7 +110,7 @@ class Counters:
     clipped_commands: int = 0  # accepted commands with at least one clipped target
     refused: Counter[str] = field(default_factory=Counter)  # reason -> n (ours)
     clips: Counter[str] = field(default_factory=Counter)  # kind -> n (targets and cycles)
-    late_targets: int = 0  # targets already due on arrival, dropped (not a refusal)
+    late_targets: int = 0  # targets due before the setpoint already sent is, dropped (not a refusal)
     watchdog_holds: int = 0
     watchdog_stops: int = 0
     estops: int = 0
@@ -110,7 +118,9 @@ class Counters:
     cycles: int = 0
     overruns: int = 0  # control cycles that started more than a period late
     ignored: int = 0  # other message types on the command channel
+    time_sync: int = 0  # TimeSyncRequests answered (a runner syncing to our clock)
     transport_errors: int = 0
+    status_file_errors: int = 0  # bridge-status.json writes that failed (logged; never fatal)
 
 
 class Trajectory:
@@ -171,7 +181,7 @@ class RobotBridge:
         if robot.is_real and not keyed:
             raise BridgeConfigError(
                 f"refusing to drive a real robot ({robot.name}) without an authentication key: set key_file "
-                "in the config (`egoguide robot-bridge keygen PATH` writes one) "
+                "in the config (`egoguide robot-bridge keygen --out FILE` writes one) "
                 "and give the same key to the policy runner")
         self.robot = robot
         self.transport = transport
@@ -190,6 +200,7 @@ class RobotBridge:
         self.stopped_at_ns = 0  # when the robot was last told to stop (watchdog, stop, estop)
         self.held_at_ns = 0  # when the watchdog last switched to holding
         self.setpoint: Setpoint | None = None  # the last setpoint sent (or the measured pose when idle)
+        self.setpoint_due_ns = 0  # when the arm is to be at ``setpoint`` (send_target's t; 0: now)
         self.traj: Trajectory | None = None
         self.last_cmd_ns = 0  # receive time of the last accepted command
         self.last_deadline_ns = 0
@@ -203,6 +214,8 @@ class RobotBridge:
         self.state: ArmState | None = None
         self.on_setpoint: Callable[[int, Setpoint], None] | None = None  # benchmark/diagnostic hook
         self.started_ns = clock_ns()
+        # t2 from the transport's receive stamp when our clock is the transport's (time.monotonic_ns)
+        self.sync_server = TimeSyncServer(transport, clock_ns=clock_ns)
 
     # --- lifecycle ------------------------------------------------------------------------------
     def start(self) -> None:
@@ -276,7 +289,14 @@ class RobotBridge:
         """Apply one received message. Returns True if it was an accepted command."""
         msg = r.msg
         if not isinstance(msg, RobotCommand):
-            self.counters.ignored += 1
+            if isinstance(msg, TimeSyncRequest):
+                try:
+                    self.sync_server.on_message(r)
+                    self.counters.time_sync += 1
+                except Exception as e:  # a full socket buffer: the client asks again
+                    log.debug("robot-bridge: time-sync reply failed: %s", e)
+            elif not isinstance(msg, TimeSyncReply):  # replies are for the clients on the bus
+                self.counters.ignored += 1
             return False
         now = self.clock_ns() if now_ns is None else now_ns
         c = self.counters
@@ -345,21 +365,23 @@ class RobotBridge:
         self.last_deadline_ns = msg.deadline_ns
         self.watchdog_tripped = False  # reported in faults until the next accepted command
 
-    def _start_setpoint(self) -> Setpoint:
+    def _start_setpoint(self, now: int) -> tuple[Setpoint, int]:
+        """Where a new trajectory starts, and when: the setpoint already sent at its due time (up to
+        one period ahead: that much is committed), or the measured pose now when not streaming."""
         if self.mode in MODES_STOPPED or self.setpoint is None:
             # Not streaming: start from where the arm is, not from where it was last told to be.
             st = self.robot.get_state()
             self.state = st
-            return setpoint_of(st)
-        return self.setpoint
+            return setpoint_of(st), now
+        return self.setpoint, max(now, self.setpoint_due_ns)
 
     def _track(self, msg: RobotCommand, now: int) -> None:
-        sp0 = self._start_setpoint()
-        traj = Trajectory(now, sp0)
-        prev, prev_t = sp0, now
+        sp0, t0 = self._start_setpoint(now)
+        traj = Trajectory(t0, sp0)
+        prev, prev_t = sp0, t0
         kinds: list[str] = []
         for t in msg.targets:
-            if t.t_ns <= now:
+            if t.t_ns <= t0:
                 self.counters.late_targets += 1
                 continue
             want = Setpoint.of(t.pose.position, t.pose.orientation, t.gripper_width_m)
@@ -371,11 +393,11 @@ class RobotBridge:
             self.counters.clipped_commands += 1
             self.counters.clips.update(kinds)
         self.traj = traj
-        self.setpoint = sp0
+        self.setpoint, self.setpoint_due_ns = sp0, t0
         self.mode = "tracking"
 
     def _hold(self, now: int) -> None:
-        sp = self._start_setpoint()
+        sp, _ = self._start_setpoint(now)
         self.traj = Trajectory(now, sp)
         self.setpoint = sp
 
@@ -433,17 +455,23 @@ class RobotBridge:
         self._last_cycle_ns = now
         self._watchdog(now)
         if self.mode in ("tracking", "holding") and self.traj is not None and self.setpoint is not None:
-            desired = self.traj.at(now)
+            # The pose due one period from now, sent with that due time (send_target's contract);
+            # the step from the previous setpoint (due one cycle earlier) is what the limits bound.
+            due = now + self.period_ns
+            desired = self.traj.at(due)
+            if self.setpoint_due_ns:  # the step spans the two setpoints' due times
+                dt_s = min(max(due - self.setpoint_due_ns, 0), 2 * self.period_ns) / 1e9
             cl = rate_limit(self.setpoint, desired, dt_s, self.limits)
             if cl.kinds:
                 c.clips.update(cl.kinds)
             sp = cl.setpoint
             try:
-                self.robot.send_target(pose_of(sp), sp.g, now + self.period_ns)
+                self.robot.send_target(pose_of(sp), sp.g, due)
             except RobotError as e:
                 self._fault(str(e))
             else:
                 self.setpoint = sp
+                self.setpoint_due_ns = due
                 if self.on_setpoint is not None:
                     self.on_setpoint(now, sp)
         if now - self._last_state_ns >= 1e9 / self.config.state_hz:
@@ -482,7 +510,7 @@ class RobotBridge:
 
     def robot_state(self) -> RobotState:
         try:
-            s = self.robot.get_state()
+            s: ArmState | None = self.robot.get_state()
             self.state = s
         except RobotError as e:
             if self.mode != "fault":
@@ -532,6 +560,8 @@ class RobotBridge:
             parts.append(f"watchdog stops {c.watchdog_stops}, estops {c.estops}")
         if c.transport_errors or st.malformed:
             parts.append(f"bus errors {c.transport_errors}, malformed {st.malformed}")
+        if c.status_file_errors:
+            parts.append(f"status file errors {c.status_file_errors}")
         if self.faults:
             parts.append("faults: " + "; ".join(self.faults)[:60])
         return " | ".join(parts)
@@ -540,20 +570,32 @@ class RobotBridge:
         c = self.counters
         return {
             "mode": self.mode, "robot": self.robot.name, "last_seq": self.last_seq, "faults": list(self.faults),
-            "counters": {k: (dict(v) if isinstance(v, Counter) else v) for k, v in asdict(c).items()},
+            # Not dataclasses.asdict: it rebuilds a Counter from (key, value) pairs, so every
+            # reason became a tuple key ({("stale", 3): 1}) and json.dumps raised TypeError.
+            "counters": {f.name: (dict(v) if isinstance(v := getattr(c, f.name), Counter) else v)
+                         for f in fields(c)},
             "transport": self.transport.stats.as_dict(), "control_hz": self.control_hz,
             "uptime_s": (self.clock_ns() - self.started_ns) / 1e9,
         }
 
     def write_status_file(self) -> None:
+        """Best effort: the status file is for people and monitoring, so no failure to build or write
+        it may stop control (under Restart=on-failure that was a crash loop the moment safety acted).
+        Failures are counted (``status_file_errors``, in STATUS= via the counters) and logged, the
+        first one and then every 100th at WARNING so a full disk does not flood the journal."""
         d = Path(self.config.state_dir)
         try:
+            text = json.dumps(self.status_dict(), indent=1)
             d.mkdir(parents=True, exist_ok=True)
             tmp = d / ".bridge-status.json.tmp"
-            tmp.write_text(json.dumps(self.status_dict(), indent=1))
+            tmp.write_text(text)
             os.replace(tmp, d / "bridge-status.json")
-        except OSError as e:
-            log.debug("robot-bridge: cannot write the status file: %s", e)
+        except Exception as e:  # OSError, TypeError/ValueError from json: all the same here
+            self.counters.status_file_errors += 1
+            n = self.counters.status_file_errors
+            log.log(logging.WARNING if n == 1 or n % 100 == 0 else logging.DEBUG,
+                    "robot-bridge: cannot write %s (%d failures so far): %s: %s",
+                    d / "bridge-status.json", n, type(e).__name__, e)
 
 
 # --- configuration file -------------------------------------------------------------------------
@@ -569,33 +611,26 @@ class LoadedConfig:
 def load_config(path: str | os.PathLike[str] | None, robot: str | None = None,
                 overrides: Mapping[str, Any] | None = None,
                 robot_overrides: Mapping[str, Any] | None = None) -> LoadedConfig:
-    """Read ``robot-bridge.toml``: ``[bridge]``, ``[safety]``, ``[robot.NAME]``. Unknown keys and
-    wrong types are errors naming the key; the key file is read (and checked: not world-readable)."""
-    data: dict[str, Any] = {}
-    if path:
-        try:
-            data = tomllib.loads(Path(path).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as e:
-            raise BridgeConfigError(f"{path}: {e}") from None
-    unknown = set(data) - {"bridge", "safety", "robot"}
-    if unknown:
-        raise BridgeConfigError(f"{path}: unknown table(s) {', '.join(sorted(unknown))}; known: bridge, safety, robot")
-    b = dict(data.get("bridge", {}))
-    b.update({k: v for k, v in (overrides or {}).items() if v is not None})
-    if robot:
-        b["robot"] = robot
+    """Read ``robot-bridge.toml``: ``[bridge]``, ``[safety]``, ``[robot.NAME]``, through the common loader:
+    unknown tables and keys and wrong types are errors naming the key, its table and the file. ``overrides``
+    (``[bridge]`` keys; ``None`` = not given), ``robot`` and ``robot_overrides`` are the command line's.
+    The key file is read (and checked: not world-readable)."""
+    data = read_toml(path, BridgeConfigError) if path else {}
+    file = str(path or "")
+    check_tables(data, ("bridge", "safety", "robot"), file, BridgeConfigError)
+    bridge = config_from_dict(BridgeConfig, data.get("bridge"), table="bridge", file=file,
+                              overrides={**(overrides or {}), "robot": robot}, error=BridgeConfigError)
+    limits = config_from_dict(SafetyLimits, data.get("safety"), table="safety", file=file, error=BridgeConfigError)
+    robots = data.get("robot", {})
+    if not isinstance(robots, dict) or not all(isinstance(v, dict) for v in robots.values()):
+        raise BridgeConfigError(f"{file}: [robot] must hold [robot.NAME] tables", file=file, key="robot")
     try:
-        bridge = config_from_dict(BridgeConfig, b, "bridge")
-        limits = config_from_dict(SafetyLimits, data.get("safety", {}), "safety")
-        robots = data.get("robot", {})
-        if not isinstance(robots, dict):
-            raise BridgeConfigError("[robot] must be a table of [robot.NAME] tables")
-        robot_class(bridge.robot)  # a clear error for an unknown name before anything else
-        rvalues = dict(robots.get(bridge.robot, {}))
-        rvalues.update(robot_overrides or {})
-        rcfg = config_from_dict(robot_class(bridge.robot).config_class, rvalues, f"robot.{bridge.robot}")
-    except (RobotConfigError, SafetyConfigError) as e:
-        raise BridgeConfigError(str(e)) from None
+        rcls = robot_class(bridge.robot)  # a clear error for an unknown name before anything else
+    except RobotConfigError as e:
+        raise BridgeConfigError(f"{file + ': ' if file else ''}[bridge] robot: {e}", file=file,
+                                key="bridge.robot") from None
+    rcfg = config_from_dict(rcls.config_class, robots.get(bridge.robot), table=f"robot.{bridge.robot}", file=file,
+                            overrides=robot_overrides, error=BridgeConfigError)
     if rcfg.gripper_max_m < limits.gripper_max_m:
         # the safety range must not exceed what the gripper can do; narrower is fine
         limits = dataclasses.replace(limits, gripper_max_m=rcfg.gripper_max_m)

@@ -9,7 +9,7 @@ Every tick ``k`` starts at the absolute deadline ``t0 + k·period`` (``clock.py`
 2. refuses a stale observation: a robot state older than ``max_state_age_s``, a frame older than
    ``max_image_age_s`` (or missing), a robot in estop/fault. A refused tick sends nothing (the bridge's
    watchdog then holds and stops the arm) and is counted by reason;
-3. every ``steps_per_inference`` ticks, builds the policy's observation at the wrist frame's capture
+3. every ``steps_per_inference`` ticks (0: ``execution_horizon``, half the policy's chunk), builds the policy's observation at the wrist frame's capture
    time: T^W history interpolated from the robot states to that instant, the gripper widths, the
    egocentric image with the camera's calibrated pose T^H (and T^{H←W} = (T^H)^{-1}·T^W, which the
    GERP branch sees and the rollout log keeps), and runs the policy;
@@ -20,8 +20,10 @@ Every tick ``k`` starts at the absolute deadline ``t0 + k·period`` (``clock.py`
 5. logs the gate value α of the chunk being executed, and records the tick into the rollout (store
    episode: images, T^W, T^H, gripper, α, the command; ``rollout.py``).
 
-The runner never talks to the robot; the bridge clips and rate-limits whatever it is sent. The same
-loop runs in real time (``RealClock``, ``deploy run``) and in simulated lockstep with the bridge and the
+The runner never talks to the robot; the bridge clips and rate-limits whatever it is sent. Every time it
+handles is on the bridge's clock: ``deploy run`` reads it through clock sync with the bridge
+(``BridgeClock``, ``[runner] bridge_clock = "sync"``, so the runner may run on another host) and sends
+nothing until synced. The same loop runs in real time (``deploy run``) and in simulated lockstep with the bridge and the
 simulated world in one process (``LockstepClock``, ``egoguide eval``).
 """
 
@@ -32,7 +34,6 @@ import logging
 import math
 import os
 import time
-import tomllib
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -41,6 +42,8 @@ from typing import Any
 
 import numpy as np
 
+from egoguide.common.config import ConfigError
+from egoguide.common.config import load as load_config_file
 from egoguide.common.geometry import relative
 from egoguide.protocol import channels
 from egoguide.protocol.messages import Heartbeat, RobotCommand, RobotState, RobotTarget
@@ -57,14 +60,14 @@ STOP_MODES = ("estop", "fault")
 POLL_SLICE_S = 0.002  # longest single wait on the bus while idling towards a deadline
 
 
-class RunnerConfigError(ValueError):
-    pass
+class RunnerConfigError(ConfigError):
+    """A bad runner config or setup (the common ``ConfigError``, so callers may catch either)."""
 
 
 @dataclass
 class RunnerConfig:
     rate_hz: float = 10.0  # the paper's policy rate
-    steps_per_inference: int = 1  # loop ticks per policy call (1: infer at every tick)
+    steps_per_inference: int = 1  # loop ticks per policy call (1: infer at every tick; 0: execution_horizon)
     max_state_age_s: float = 0.1  # robot state older than this: refuse the tick
     max_image_age_s: float = 0.25  # camera frame older than this: refuse the tick
     exec_margin_s: float = 0.01  # UMI action_exec_latency: targets due before now + this are dropped
@@ -87,12 +90,18 @@ class RunnerConfig:
     seed: int = 0
     on_exit: str = "stop"  # what to send when the runner stops: stop | hold | none
     inference_latency_s: float = 0.0  # lockstep only: simulated time a policy call takes
+    # Whose clock the runner reads: "sync" = the bridge's, through clock sync with it over the bus (the
+    # runner may be on another host; on one host the offset is ~0); "local" = this host's monotonic clock
+    # (only right on the bridge's host, or for a bridge that does not answer time sync).
+    bridge_clock: str = "sync"
+    bridge_sender: str = "robot-bridge"  # the bridge's sender id ([bridge] sender): time-sync replies from it only
+    clock_offset_ms: float = 0.0  # tests: pretend this host's clock reads this much ahead (another host)
 
     def validate(self) -> None:
         if not (0.5 <= self.rate_hz <= 100.0):
             raise RunnerConfigError("rate_hz must be within 0.5..100 Hz")
-        if not (1 <= self.steps_per_inference <= 100):
-            raise RunnerConfigError("steps_per_inference must be within 1..100")
+        if not (0 <= self.steps_per_inference <= 100):
+            raise RunnerConfigError("steps_per_inference must be within 0..100 (0: half the policy's chunk)")
         for name, top in (("max_state_age_s", 5.0), ("max_image_age_s", 5.0), ("deadline_s", 2.0)):
             v = getattr(self, name)
             if not (0.0 < v <= top):
@@ -104,6 +113,12 @@ class RunnerConfig:
             raise RunnerConfigError("on_exit must be stop, hold or none")
         if self.duration_s < 0:
             raise RunnerConfigError("duration_s must be >= 0")
+        if self.bridge_clock not in ("sync", "local"):
+            raise RunnerConfigError('bridge_clock must be "sync" (clock sync with the bridge) or "local"')
+        if not self.bridge_sender:
+            raise RunnerConfigError("bridge_sender must be the bridge's sender id ([bridge] sender)")
+        if not (abs(self.clock_offset_ms) <= 86_400_000.0):
+            raise RunnerConfigError("clock_offset_ms must be within ±1 day")
 
     @property
     def period_ns(self) -> int:
@@ -139,8 +154,24 @@ class TickInfo:
     dropped: int = 0
     predict_ms: float = 0.0
     out_ns: int = 0  # when the policy output was ready
+    clock_offset_ns: int | None = None  # the runner clock's estimate of bridge − local (BridgeClock)
     sent_ns: int = 0
     T_hw: np.ndarray | None = None  # T^{H<-W} of the observation
+
+
+def execution_horizon(policy: Any, rate_hz: float) -> int:
+    """Loop ticks each chunk is executed for when ``steps_per_inference`` is 0: half the chunk's
+    duration (16 steps at 20 Hz: 0.4 s, 4 ticks at 10 Hz), as Diffusion Policy executes 8 of its 16
+    predicted steps. Why not every tick: each new chunk is anchored on the measured pose, so a policy
+    whose chunks are a few mm off per step re-plans from its own error ten times a second, and a grasp
+    (close, then lift) never sees the closing finished before the next chunk moves on (issue 14: a
+    Wrist-Only policy fitted to two demonstrations, 0/2 at every tick, 2/2 at 3-4 ticks, 0/2 at 6).
+    Why not the whole chunk: its far end is the least accurate part and runs blind for 0.8 s."""
+    k = int(getattr(policy, "chunk", 0) or 0)
+    fps = float(getattr(policy, "fps", 20.0) or 20.0)
+    if k <= 1:
+        return 1
+    return max(1, int(round(k / 2 / fps * rate_hz)))
 
 
 def alpha_at(alpha: Any, index: int) -> float | None:
@@ -178,6 +209,7 @@ class PolicyRunner:
         self.tracker = StateTracker()
         self.counters = RunnerCounters()
         self.period_ns = self.config.period_ns
+        self.steps_per_inference = self.config.steps_per_inference or execution_horizon(policy, self.config.rate_hz)
         self.seq = 0
         self.k = 0
         self.t0_ns: int | None = None
@@ -188,6 +220,9 @@ class PolicyRunner:
         self.ticks: collections.deque[TickInfo] = collections.deque(maxlen=100_000)
         self.on_command: Callable[[RobotCommand, TickInfo], None] | None = None  # benchmark hook
         self.other_messages = 0
+        # A BridgeClock takes the time-sync replies from the bus and sends its requests as we poll.
+        self._clock_msg: Callable[[Any], bool] | None = getattr(clock, "on_message", None)
+        self._clock_poll: Callable[[], None] | None = getattr(clock, "poll", None)
         from egoguide.workstation.policy import inference  # noqa: F401  (torch loads now, not in tick 0)
 
     # --- the bus --------------------------------------------------------------------------------
@@ -197,6 +232,8 @@ class PolicyRunner:
         end = time.monotonic() + max(0.0, timeout_s)
         while True:
             rem = end - time.monotonic()
+            if self._clock_poll is not None:
+                self._clock_poll()
             try:
                 # Short slices: a transport that shares its LCM handle with another thread (memq, or a
                 # bridge in this process) may first wait for that thread's handle call, and a long
@@ -212,7 +249,7 @@ class PolicyRunner:
             if isinstance(r.msg, RobotState):
                 self.tracker.add(r.msg)
                 n += 1
-            else:
+            elif self._clock_msg is None or not self._clock_msg(r):
                 self.other_messages += 1
             if time.monotonic() >= end and n >= 64:
                 return n
@@ -229,6 +266,8 @@ class PolicyRunner:
     # --- observation ----------------------------------------------------------------------------
     def _check(self, now: int, state: RobotState | None, wrist: Frame | None, ego: Frame | None) -> str:
         c = self.config
+        if not getattr(self.clock, "synced", True):
+            return "clock"  # lost the bridge's clock (a restarted bridge): nothing is sent until resynced
         if state is None or too_old(state.t_ns, now, c.max_state_age_s):
             return "state"
         if state.mode in STOP_MODES:
@@ -261,6 +300,11 @@ class PolicyRunner:
             self.t0_ns = self.clock.now_ns()
         t_sched = self.t0_ns + self.k * self.period_ns
         behind = self.clock.now_ns() - t_sched
+        if behind < -2 * self.period_ns:
+            # The grid is far ahead: the clock stepped back (a restarted bridge's clock starts afresh).
+            log.warning("runner: the clock moved back by %.0f ms; the tick grid starts again now", -behind / 1e6)
+            self.t0_ns += behind
+            t_sched += behind
         if behind > self.period_ns:
             # A stall (a slow inference, the machine paused us): skip the deadlines already missed
             # rather than run a burst of ticks on stale timing; the grid keeps its phase.
@@ -271,6 +315,8 @@ class PolicyRunner:
         wake = self.clock.wait_until(t_sched, idle=self.poll_bus)
         self.poll_bus(0.0)
         info = TickInfo(self.k, t_sched, wake)
+        off = getattr(self.clock, "offset_ns", None)
+        info.clock_offset_ns = None if off is None else int(off)
         self.k += 1
         self.counters.ticks += 1
         if wake - t_sched > self.period_ns // 2:
@@ -293,7 +339,7 @@ class PolicyRunner:
         info.obs_t_ns = wrist.t_ns
         if self.T_head is not None:
             info.T_hw = relative(self.T_head, T_w)  # T^{H<-W} = (T^H)^-1 T^W
-        if self.chunk is None or self.chunk_age >= c.steps_per_inference:
+        if self.chunk is None or self.chunk_age >= self.steps_per_inference:
             t_in = time.perf_counter()
             try:
                 chunk = self.policy.predict(obs)
@@ -325,7 +371,8 @@ class PolicyRunner:
         if self.recorder is not None:
             self.recorder.frame(info.obs_t_ns, wrist.rgb, ego.rgb if ego is not None else None, T_w, self.T_head,
                                 width, self.task, {"alpha": info.alpha, "inferred": info.inferred, "seq": info.seq,
-                                                   "n_targets": info.n_targets, "dropped": info.dropped})
+                                                   "n_targets": info.n_targets, "dropped": info.dropped,
+                                                   "clock_offset_ns": info.clock_offset_ns})
         self.ticks.append(info)
         return info
 
@@ -362,6 +409,8 @@ class PolicyRunner:
         dur_ticks = int(math.ceil(self.config.duration_s * self.config.rate_hz)) if self.config.duration_s else None
         limit = min(x for x in (max_ticks, dur_ticks, 2**62) if x is not None)
         last_status = 0.0
+        if not self.wait_for_clock(should_stop, service):
+            return self.counters
         while self.counters.ticks < limit:
             if should_stop is not None and should_stop():
                 break
@@ -373,6 +422,26 @@ class PolicyRunner:
             if until is not None and until(info):
                 break
         return self.counters
+
+    def wait_for_clock(self, should_stop: Callable[[], bool] | None = None, service: Any = None) -> bool:
+        """Before the first tick: until the clock is synced with the bridge's (``BridgeClock``; other
+        clocks are), take in the bus and say so in the status. False if told to stop meanwhile."""
+        t_start = last_status = time.monotonic()
+        warn_at = 5.0
+        while not getattr(self.clock, "synced", True):
+            if should_stop is not None and should_stop():
+                return False
+            self.poll_bus(0.05)
+            now = time.monotonic()
+            if service is not None and now - last_status > 0.5:
+                last_status = now
+                service.tick(self.status_line())
+            if now - t_start > warn_at:
+                warn_at += 30.0
+                log.warning("runner: no time-sync reply from %r after %.0f s: is the bridge running on this bus "
+                            "(channel prefix, key) and answering time sync? (bridge_clock = \"local\" only "
+                            "on the bridge's host)", self.config.bridge_sender, now - t_start)
+        return True
 
     def finish(self) -> None:
         """What the runner sends when it stops (``on_exit``): the arm stops or holds at once instead of
@@ -393,8 +462,13 @@ class PolicyRunner:
     def status_line(self) -> str:
         c = self.counters
         a = next((x for _, x in reversed(self.alpha_log) if x is not None), None)
+        clock_status = getattr(self.clock, "status", None)
+        if clock_status is not None and not getattr(self.clock, "synced", True):
+            return clock_status()  # "waiting for the bridge's clock (...)"
         parts = [f"ticks {c.ticks}, inferences {c.inferences}, commands {c.commands}",
                  f"targets {c.targets_sent} sent, {c.targets_dropped} dropped as due"]
+        if clock_status is not None:
+            parts.append(clock_status())
         if a is not None:
             parts.append(f"alpha {a:.2f}")
         if c.refused:
@@ -417,32 +491,31 @@ class PolicyRunner:
         return {"ticks": c.ticks, "inferences": c.inferences, "commands": c.commands, "targets_sent": c.targets_sent,
                 "targets_dropped": c.targets_dropped, "fallbacks": c.fallbacks, "refused": dict(c.refused),
                 "late_ticks": c.late_ticks, "skipped_ticks": c.skipped_ticks, "bad_chunks": c.bad_chunks, "send_errors": c.send_errors,
-                "alpha_mean": float(np.mean(alphas)) if alphas else None}
+                "alpha_mean": float(np.mean(alphas)) if alphas else None,
+                "clock": self.clock_stats()}
+
+    def clock_stats(self) -> dict[str, Any] | None:
+        """The clock's summary (mode, offset, uncertainty, ...) and, over the ticks that sent a command,
+        the estimated offset bridge − local (ms: min, p50, max), for a clock that estimates one."""
+        summary = getattr(self.clock, "summary", None)
+        if summary is None:
+            return None
+        d = dict(summary())
+        offs = np.array([t.clock_offset_ns for t in self.ticks if t.seq and t.clock_offset_ns is not None],
+                        dtype=np.float64)
+        if offs.size:
+            d["offset_ms_over_commands"] = {"min": round(float(offs.min()) / 1e6, 6),
+                                            "p50": round(float(np.median(offs)) / 1e6, 6),
+                                            "max": round(float(offs.max()) / 1e6, 6)}
+        return d
 
 
 # --- configuration --------------------------------------------------------------------------------
 def load_runner_config(path: str | os.PathLike[str] | None, overrides: dict[str, Any] | None = None) -> RunnerConfig:
-    """``[runner]`` of a TOML file (deploy/runner.example.toml), then the command line's overrides.
-    Unknown keys and wrong types are errors naming the key."""
-    from egoguide.hw.robot.base import RobotConfigError, config_from_dict
-
-    data: dict[str, Any] = {}
-    if path:
-        try:
-            data = tomllib.loads(Path(path).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as e:
-            raise RunnerConfigError(f"{path}: {e}") from None
-    unknown = set(data) - {"runner"}
-    if unknown:
-        raise RunnerConfigError(f"{path}: unknown table(s) {', '.join(sorted(unknown))}; known: runner")
-    values = dict(data.get("runner", {}))
-    values.update({k: v for k, v in (overrides or {}).items() if v is not None})
-    try:
-        cfg = config_from_dict(RunnerConfig, values, "runner")
-    except RobotConfigError as e:
-        raise RunnerConfigError(str(e)) from None
-    cfg.validate()
-    return cfg
+    """``[runner]`` of a TOML file (deploy/runner.example.toml), then the command line's overrides (``None``:
+    not given), through the common loader: unknown tables and keys and wrong types are errors naming the
+    key, its table and the file."""
+    return load_config_file(RunnerConfig, path or None, table="runner", overrides=overrides, error=RunnerConfigError)
 
 
 def head_pose_from_calibration(path: str) -> np.ndarray:
@@ -462,7 +535,10 @@ def head_pose_from_calibration(path: str) -> np.ndarray:
 # runner's options (device, seed, link, task, max_speed_m_s, lock) and returns ``(policy, task)``; the
 # runner knows the name only. "oracle" is the simulated world's scripted demonstrator, reading the world
 # the simulated robot publishes on its link.
-POLICY_LOADERS: dict[str, str] = {"oracle": "egoguide.sim.oracle:open_oracle"}
+# "replay:STORE" replays, in each evaluation trial, the stored demonstration of that trial's layout;
+# "episode:STORE?id=ID" one recorded episode's labels on any robot (``deploy replay``).
+POLICY_LOADERS: dict[str, str] = {"oracle": "egoguide.sim.oracle:open_oracle", "replay": "egoguide.sim.replay:open_replay",
+                                  "episode": "egoguide.workstation.control.replay:open_episode_spec"}
 
 
 def load_policy_spec(spec: str, device: str = "cpu", seed: int = 0, **options: Any) -> tuple[Any, str]:
@@ -477,7 +553,7 @@ def load_policy_spec(spec: str, device: str = "cpu", seed: int = 0, **options: A
             fn = getattr(importlib.import_module(module), factory)
         except ImportError as e:
             raise RunnerConfigError(f"policy {spec!r} needs {module}, which cannot be imported: {e}") from None
-        return fn(spec, device=device, seed=seed, **options)  # type: ignore[no-any-return]
+        return fn(spec, device=device, seed=seed, **options)
     from egoguide.workstation.policy import load_policy
 
     return load_policy(spec, device=device, seed=seed), ""
@@ -489,4 +565,5 @@ def policy_info(policy: Any, spec: str) -> dict[str, Any]:
 
 
 __all__ = ["PolicyRunner", "RunnerConfig", "RunnerConfigError", "RunnerCounters", "TickInfo", "alpha_at",
+           "execution_horizon",
            "load_runner_config", "head_pose_from_calibration", "load_policy_spec", "POLICY_LOADERS"]

@@ -8,6 +8,13 @@
 
 Folders are written under a temporary name, fsynced and renamed, so a crash never leaves half a
 checkpoint; ``checkpoints/latest`` names the newest one.
+
+Compatibility: ``config.json`` records ``model_schema`` (``MODEL_SCHEMA``: bumped whenever the code
+that turns a ``PolicyConfig`` into layers changes what it builds) next to the full config. Loading
+refuses, with an error naming what differs, a checkpoint of another schema, and one whose tensors do
+not fit the model this code builds from its config (each differing tensor with both shapes, and the
+config fields the checkpoint lacks, which were filled from today's defaults) — rather than leaving
+torch's size-mismatch trace, or, for a partial load, silently random layers.
 """
 
 from __future__ import annotations
@@ -29,7 +36,15 @@ from egoguide.workstation.policy.normalize import NormStats
 
 FORMAT = "egoguide-policy"
 FORMAT_VERSION = 1
+# The model schema: what the model code builds from a config. Checkpoints written before it was recorded
+# are schema 1 (the code it was introduced with). Bump it, and say what changed in SCHEMA_CHANGES, when a
+# change to models/ makes the same config build different layers.
+MODEL_SCHEMA = 1
+SCHEMA_CHANGES: dict[int, str] = {1: "the first recorded schema"}
 
+
+class CheckpointMismatch(ValueError):
+    """A checkpoint this code cannot load as it was trained; the message says what differs."""
 
 def _fsync_dir(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
@@ -85,7 +100,8 @@ def save_checkpoint(path: Path, *, model: nn.Module, meta: dict[str, Any], stats
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    _write_json(tmp / "config.json", {"format": FORMAT, "format_version": FORMAT_VERSION, **meta})
+    _write_json(tmp / "config.json", {"format": FORMAT, "format_version": FORMAT_VERSION,
+                                      "model_schema": MODEL_SCHEMA, **meta})
     _write_json(tmp / "norm_stats.json", stats.to_dict())
     _save_tensors(tmp / "model.safetensors", model_state(model))
     if ema:
@@ -128,7 +144,38 @@ def read_meta(path: Path) -> dict[str, Any]:
     if int(meta.get("format_version", 0)) > FORMAT_VERSION:
         raise ValueError(f"{path} was written by a newer EgoGuide (checkpoint format "
                          f"{meta['format_version']} > {FORMAT_VERSION}); upgrade to load it")
+    schema = int(meta.get("model_schema", 1))
+    if schema != MODEL_SCHEMA:
+        what = SCHEMA_CHANGES.get(max(schema, MODEL_SCHEMA), "")
+        raise CheckpointMismatch(
+            f"{path} holds a model of schema {schema}; this EgoGuide builds schema {MODEL_SCHEMA}"
+            + (f" ({what})" if what else "") + ": retrain it, or load it with the EgoGuide that wrote it")
     return meta
+
+
+def absent_config_fields(config: dict[str, Any]) -> list[str]:
+    """``section.field=default`` for each config field the checkpoint's config lacks (written before the
+    field existed): the model was rebuilt with today's default there."""
+    import dataclasses
+
+    ref = PolicyConfig()
+    out = []
+    for section in ("data", "model"):
+        have = config.get(section, {})
+        for f in dataclasses.fields(getattr(ref, section)):
+            if f.name not in have:
+                out.append(f"{section}.{f.name}={getattr(getattr(ref, section), f.name)!r}")
+    return out
+
+
+def _shape_report(model: nn.Module, sd: dict[str, torch.Tensor], strict: bool) -> list[str]:
+    mine = model.state_dict()
+    diffs = [f"{k}: {tuple(v.shape)} in the checkpoint, {tuple(mine[k].shape)} here"
+             for k, v in sd.items() if k in mine and tuple(v.shape) != tuple(mine[k].shape)]
+    if strict:
+        diffs += [f"{k}: missing from the checkpoint" for k in mine if k not in sd]
+        diffs += [f"{k}: in the checkpoint, not in this model" for k in sd if k not in mine]
+    return diffs
 
 
 def resolve_factory(spec: str):
@@ -146,7 +193,7 @@ def _placeholder_features(n: int, d: int | None) -> torch.Tensor | None:
     return None if not d else torch.zeros(n, d)
 
 
-def build_model(meta: dict[str, Any], stats: NormStats, base: BasePolicy | None = None) -> nn.Module:
+def build_model(meta: dict[str, Any], stats: NormStats, base: BasePolicy | None = None) -> FlowPolicy | GERP:
     """Rebuild an untrained model of the right shape from a checkpoint's description."""
     cfg = PolicyConfig.from_dict(meta["config"])
     tasks = meta["tasks"]
@@ -176,10 +223,24 @@ def load_weights(model: nn.Module, ckpt: Path, use_ema: bool = True) -> None:
     if use_ema and (ckpt / "ema.safetensors").is_file():
         sd.update(load_file(str(ckpt / "ema.safetensors")))
     strict = not (isinstance(model, GERP) and not model.internal_base)
-    missing, unexpected = model.load_state_dict(sd, strict=False)
-    if strict and (missing or unexpected):
-        raise ValueError(f"checkpoint {ckpt} does not match the model: missing {missing[:5]}, "
-                         f"unexpected {unexpected[:5]}")
+    if not strict:  # an external base's weights are its factory's; everything else must be there
+        sd_keys = {k for k in model.state_dict() if not k.startswith("base.")}
+        lacking = sorted(sd_keys - set(sd))
+    else:
+        lacking = []
+    diffs = _shape_report(model, sd, strict) + [f"{k}: missing from the checkpoint" for k in lacking]
+    if diffs:
+        try:
+            absent = absent_config_fields(read_meta(ckpt).get("config", {}))
+        except (OSError, ValueError):
+            absent = []
+        more = f" (and {len(diffs) - 8} more)" if len(diffs) > 8 else ""
+        raise CheckpointMismatch(
+            f"checkpoint {ckpt} does not fit the model this code builds from its config: "
+            + "; ".join(diffs[:8]) + more
+            + (f". Config fields the checkpoint lacks (today's defaults used): {', '.join(absent)}" if absent else "")
+            + f". Model schema {MODEL_SCHEMA} here; retrain, or load it with the EgoGuide that wrote it")
+    model.load_state_dict(sd, strict=False)
 
 
 def load_model(path: str | Path, device: str | torch.device = "cpu", use_ema: bool = True

@@ -18,6 +18,7 @@ import hashlib
 import logging
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -154,8 +155,10 @@ class PolicyDataset(Dataset):
     """Map-style dataset over (episode, frame). Items are ints or (index, augmentation seed) pairs."""
 
     def __init__(self, source: EpisodeSource, episodes: Sequence[EpisodeFrames], cfg: DataConfig,
-                 tasks: Sequence[str], views: Sequence[str] = ("wrist", "head"), train: bool = True):
+                 tasks: Sequence[str], views: Sequence[str] = ("wrist", "head"), train: bool = True,
+                 features: Any = None):
         self.source, self.episodes, self.cfg = source, list(episodes), cfg
+        self.features = features  # a features.FeatureCache: its views come as "<view>_feat", not images
         self.task_index = {t: i for i, t in enumerate(tasks)}
         self.views, self.train = tuple(views), train
         self.aug = ImageAug.from_data_config(cfg, train)
@@ -182,19 +185,22 @@ class PolicyDataset(Dataset):
             f = ep.features(rows[sel, 1], self.cfg)
             arrays = {k: (v if k == "action_mask" else v.astype(np.float32)) for k, v in f.items()}
             task = self.task_index[ep.info.task]
-            for j, n in enumerate(sel):
-                d = out[n]
+            for j, row_i in enumerate(sel):  # (a numpy integer: not the int n below)
+                d = out[row_i]
                 for k, v in arrays.items():
                     d[k] = torch.from_numpy(np.ascontiguousarray(v[j]))
                 d["task_index"] = torch.tensor(task, dtype=torch.int64)
                 d["task"] = ep.info.task  # type: ignore[assignment]  # collates to a list (external bases)
                 d["episode"] = torch.tensor(int(e), dtype=torch.int64)
-                d["frame"] = torch.tensor(int(rows[n, 1]), dtype=torch.int64)
+                d["frame"] = torch.tensor(int(rows[row_i, 1]), dtype=torch.int64)
         for n, (_, seed) in enumerate(pairs):
             e, t = (int(x) for x in rows[n])
             rng = np.random.default_rng(seed) if (self.train and seed is not None) else None
             info = self.episodes[e].info
             for view in self.views:
+                if self.features is not None and self.features.has(view):
+                    out[n][f"{view}_feat"] = torch.from_numpy(self.features.get(info.id, view, t))
+                    continue
                 img = self.source.image(info.id, view, t)
                 img = prepare_image(img, self.cfg.image_size, self.cfg.resize, self.aug, rng)
                 out[n][f"{view}_image"] = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))

@@ -81,6 +81,9 @@ class NormStats(dict):
 class Normalizer(nn.Module):
     """Per-dimension affine normalisation kept as buffers, so it moves with the model and is saved."""
 
+    scale: torch.Tensor  # buffers (register_buffer), declared for the type checker
+    offset: torch.Tensor
+
     def __init__(self, stats: FeatureStats, mode: str = "mean_std", min_std: float = 1e-4) -> None:
         super().__init__()
         scale, offset = stats.scale_offset(mode, min_std)

@@ -24,7 +24,7 @@ import platform
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 import torch.distributed as dist
@@ -223,11 +223,13 @@ class Trainer:
                     base_desc = {"kind": "internal", "path": str(base_path), "meta": bmeta,
                                  "stats": bstats.to_dict()}
                 else:
+                    assert base_factory  # __init__: gerp needs a base path or a base factory
                     base = ck.resolve_factory(base_factory)(**(base_kwargs or {}))
                     base_desc = {"kind": "external", "factory": base_factory, "kwargs": base_kwargs or {}}
             self.stats, self.tasks = stats, tasks
             torch.manual_seed(cfg.train.seed)
             if self.kind == "gerp":
+                assert base is not None  # set by either branch above
                 model = GERP(base, cfg.model, cfg.data, tasks, stats)
             else:
                 model = FlowPolicy(self.kind, cfg.model, cfg.data, tasks, stats)
@@ -248,7 +250,7 @@ class Trainer:
         groups = [{"params": rest, "lr_scale": 1.0}]
         if gate:
             groups.append({"params": gate, "lr_scale": tc.gate_lr_scale})
-        self.opt = torch.optim.AdamW(groups, lr=tc.lr, betas=tuple(tc.betas), weight_decay=tc.weight_decay)
+        self.opt = torch.optim.AdamW(groups, lr=tc.lr, betas=cast(tuple[float, float], tuple(tc.betas)), weight_decay=tc.weight_decay)
         self.ema = EMA(named, tc.ema_decay)
         self.step = 0
         if self.start_ckpt is not None:
@@ -267,7 +269,7 @@ class Trainer:
         self.amp = tc.amp == "bf16" or (tc.amp == "auto" and dev.type == "cuda")
 
     @staticmethod
-    def _task_encoder(model: nn.Module):
+    def _task_encoder(model: FlowPolicy | GERP) -> nn.Module:
         return model.residual.obs.task if isinstance(model, GERP) else model.obs.task
 
     def meta(self) -> dict[str, Any]:
@@ -277,10 +279,45 @@ class Trainer:
                 "host": platform.node()}
 
     # --- loops -------------------------------------------------------------------------------------
+    def frozen_encoders(self) -> dict[str, nn.Module]:
+        """view -> the frozen, cacheable image encoder that reads it (features.py), for every view whose
+        encoder is one: the trained policy's own, and for GERP the internal base's wrist encoder."""
+        from egoguide.workstation.policy.features import cacheable
+
+        m = self.model
+        owners = ([m.residual.obs, *([cast(FlowPolicy, m.base).obs] if m.internal_base else [])]
+                  if isinstance(m, GERP) else [m.obs])
+        out: dict[str, nn.Module] = {}
+        for obs in owners:
+            for v, enc in obs.images.items():
+                if cacheable(enc):
+                    out[v] = enc
+        return out
+
+    def _feature_cache(self):
+        dc = self.cfg.data
+        if not dc.feature_cache:
+            return None
+        encs = self.frozen_encoders()
+        if not encs:
+            return None
+        from egoguide.workstation.policy.features import build_cache
+
+        c0 = time.process_time()
+        cache = build_cache(self.source, self.train_frames + self.val_frames, dc, encs, self.out / "features",
+                            self.device, write=self.dist.main)
+        self.cache_cpu_s = time.process_time() - c0
+        return cache
+
     def _loaders(self):
         dc, tc = self.cfg.data, self.cfg.train
         views = views_for(self.kind)
-        train_ds = PolicyDataset(self.source, self.train_frames, dc, self.tasks, views, train=True)
+        cache = self._feature_cache()
+        workers = dc.num_workers
+        if cache is not None and all(cache.has(v) for v in views) and workers:
+            log.info("every view comes from the feature cache: loading in the main process (no workers)")
+            workers = 0
+        train_ds = PolicyDataset(self.source, self.train_frames, dc, self.tasks, views, train=True, features=cache)
         if len(train_ds) == 0:
             raise ValueError("no training samples (episodes too short for one action step, or missing data)")
         bs = tc.batch_size
@@ -293,14 +330,14 @@ class Trainer:
                                    seed=tc.seed, drop_last=True)
         self.sampler = SeededSampler(inner, tc.seed)
         pin = self.device.type == "cuda"
-        self.train_loader = make_loader(train_ds, bs, self.sampler, dc.num_workers, pin)
+        self.train_loader = make_loader(train_ds, bs, self.sampler, workers, pin)
         self.batches_per_epoch = len(inner) // bs
         self.val_loader = None
         if self.val_frames:
-            val_ds = PolicyDataset(self.source, self.val_frames, dc, self.tasks, views, train=False)
+            val_ds = PolicyDataset(self.source, self.val_frames, dc, self.tasks, views, train=False, features=cache)
             if len(val_ds):
                 vs = DistributedSampler(val_ds, num_replicas=self.dist.world, rank=self.dist.rank, shuffle=False)
-                self.val_loader = make_loader(val_ds, bs, vs, dc.num_workers, pin, drop_last=False)
+                self.val_loader = make_loader(val_ds, bs, vs, workers, pin, drop_last=False)
 
     def _loss_kwargs(self, step: int) -> dict[str, Any]:
         if self.kind != "gerp":
@@ -372,11 +409,11 @@ class Trainer:
         if self.dist.enabled:
             dist.all_reduce(sums)
         n = max(float(sums[5]), 1.0)
-        out = {"val_loss": float(sums[0]) / n, "val_action_mse": float(sums[1]) / n}
+        res = {"val_loss": float(sums[0]) / n, "val_action_mse": float(sums[1]) / n}
         if self.kind == "gerp":
-            out.update(val_base_mse=float(sums[2]) / n, val_residual_mse=float(sums[3]) / n,
+            res.update(val_base_mse=float(sums[2]) / n, val_residual_mse=float(sums[3]) / n,
                        val_alpha=float(sums[4]) / n)
-        return out
+        return res
 
     def save(self, final: bool = False) -> Path | None:
         if not self.dist.main:
@@ -397,6 +434,22 @@ class Trainer:
         if final:
             ck.save_checkpoint(self.out / "final", model=self.model, meta=meta, stats=self.stats, ema=ema)
         return path
+
+    def _keep_best(self, v: dict[str, float]) -> None:
+        """``train.select``: RUN/best/ holds the checkpoint with the lowest value of that metric so far
+        (its config.json's ``selected`` says which step and value)."""
+        key = self.cfg.train.select
+        if not key or key not in v or not self.dist.main or not math.isfinite(v[key]):
+            return
+        best = getattr(self, "_best", None)
+        if best is None and (self.out / "best" / "config.json").is_file():  # a resumed run
+            best = ck.read_meta(self.out / "best").get("selected", {}).get("value")
+        if best is not None and v[key] >= best:
+            return
+        self._best = v[key]
+        meta = {**self.meta(), "selected": {"metric": key, "value": v[key], "step": self.step}}
+        ck.save_checkpoint(self.out / "best", model=self.model, meta=meta, stats=self.stats,
+                           ema=dict(self.ema.shadow))
 
     def _write_metrics(self, row: dict[str, Any]) -> None:
         if not self.dist.main:
@@ -460,14 +513,15 @@ class Trainer:
                         last_t, last_step = now, self.step
                         row = {k: float(v) for k, v in m.items()}
                         row.update(step=self.step, epoch=epoch, samples_per_s=sps)
-                        bar.set_postfix(loss=f"{row['loss']:.4f}", lr=f"{row['lr']:.1e}",
-                                        **({"alpha": f"{row['alpha']:.2f}"} if "alpha" in row else {}))
+                        extra: dict[str, Any] = {"alpha": f"{row['alpha']:.2f}"} if "alpha" in row else {}
+                        bar.set_postfix(loss=f"{row['loss']:.4f}", lr=f"{row['lr']:.1e}", **extra)
                     if self.step % val_every == 0 or self.step == tc.steps:
                         v = self.validate()
                         if v:
                             row = row or {"step": self.step, "epoch": epoch, **{k: float(x) for k, x in m.items()}}
                             row.update(v)
                             log.info("step %d: %s", self.step, ", ".join(f"{k} {x:.4g}" for k, x in v.items()))
+                            self._keep_best(v)
                     if row is not None:
                         self.history.append(row)
                         self._write_metrics(row)

@@ -7,6 +7,9 @@ keeps *where* things are, which is what a reaching policy needs; then a linear l
 ``PretrainedImageEncoder``: the frozen DINOv2 / CLIP encoders of the guidance package
 (``egoguide.workstation.guidance.encoders``), imported only when chosen.
 
+``encoder = "pretrained"``: a ``SceneEncoder`` folder pretrained on labelled simulated scenes, frozen,
+its features cacheable per frame (``models/scene_encoder.py``, ``features.py``).
+
 ``TaskEncoder``: a learned embedding per task string, or frozen CLIP text features of the task strings
 (computed once, kept as a buffer so the checkpoint needs no text model at inference), then a projection.
 """
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -92,6 +96,8 @@ class PretrainedImageEncoder(nn.Module):
     path instead (the same folder must be present where the policy is loaded).
     """
 
+    backbone: Any  # the guidance package's encoder, set with object.__setattr__ in __init__
+
     def __init__(self, kind: str, path: str | None, out_dim: int):
         super().__init__()
         try:
@@ -120,7 +126,11 @@ def make_image_encoder(cfg, view: str = "wrist") -> nn.Module:
         return ConvEncoder(ch, cfg.keypoints, cfg.feature_dim, cfg.conv_refine)
     if cfg.encoder in ("dinov2", "clip"):
         return PretrainedImageEncoder(cfg.encoder, cfg.encoder_path, cfg.feature_dim)
-    raise ValueError(f"unknown image encoder {cfg.encoder!r} (conv, dinov2, clip)")
+    if cfg.encoder == "pretrained":  # a SceneEncoder folder (models/scene_encoder.py)
+        from egoguide.workstation.policy.models.scene_encoder import FrozenSceneEncoder
+
+        return FrozenSceneEncoder(cfg.encoder_path, cfg.feature_dim, getattr(cfg, "encoder_finetune", False))
+    raise ValueError(f"unknown image encoder {cfg.encoder!r} (conv, dinov2, clip, pretrained)")
 
 
 def clip_text_features(model_dir: str, texts: Sequence[str]) -> torch.Tensor:
@@ -136,6 +146,9 @@ def clip_text_features(model_dir: str, texts: Sequence[str]) -> torch.Tensor:
 
 
 class TaskEncoder(nn.Module):
+    embed: nn.Module  # nn.Embedding or nn.Linear, by kind
+    features: torch.Tensor  # buffer, kind == "clip" only
+
     def __init__(self, tasks: Sequence[str], dim: int, kind: str = "embedding", model_dir: str | None = None,
                  features: torch.Tensor | None = None):
         super().__init__()

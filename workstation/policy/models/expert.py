@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -71,8 +72,9 @@ class FlowExpert(nn.Module):
             self.out.weight.mul_(0.1)
             self.out.bias.zero_()
             for f in self.film:
-                f.weight.mul_(0.1)
-                f.bias.zero_()
+                film = cast(StackedLinear, f)  # ModuleList items are typed as plain Module
+                film.weight.mul_(0.1)
+                film.bias.zero_()
 
     def context(self, cond: torch.Tensor, time_emb: torch.Tensor) -> tuple[torch.Tensor, list, torch.Tensor]:
         """Everything that depends on the observation and t but not on x_t: (E,B,H), per-block FiLM and
@@ -122,7 +124,7 @@ class FlowExpert(nn.Module):
             raise ValueError("only experts of identical shape can be stacked")
         cond_dim = e0.cond.weight.shape[1]
         out = FlowExpert(e0.chunk, e0.action_dim, cond_dim, e0.hidden, len(e0.film),
-                         e0.fc1[0].weight.shape[2] // e0.hidden, e0.time_dim,
+                         cast(StackedLinear, e0.fc1[0]).weight.shape[2] // e0.hidden, e0.time_dim,
                          members=sum(e.members for e in experts))
         with torch.no_grad():
             for name, p in out.named_parameters():

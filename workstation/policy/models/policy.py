@@ -13,7 +13,7 @@ protocol) returns physical wrist-relative chunks.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, TypedDict, cast, runtime_checkable
 
 import torch
 from torch import nn
@@ -23,6 +23,9 @@ from egoguide.workstation.policy.models import flow
 from egoguide.workstation.policy.models.encoders import TaskEncoder, make_image_encoder
 from egoguide.workstation.policy.models.expert import FlowExpert, sincos_time
 from egoguide.workstation.policy.normalize import Normalizer, NormStats
+
+if TYPE_CHECKING:
+    from egoguide.workstation.policy.models.scene_encoder import FrozenSceneEncoder
 
 VIEW_SETS = {"base": ("wrist",), "direct": ("wrist", "head"), "residual": ("head",)}
 STATE_SETS = {"base": ("state_wrist",), "direct": ("state_wrist", "state_head"), "residual": ("state_head",)}
@@ -61,7 +64,7 @@ class ObsEncoder(nn.Module):
         self.images = nn.ModuleDict({v: make_image_encoder(cfg, v) for v in self.views})
         self.state_norm = nn.ModuleDict({k: Normalizer(stats[k], data.norm_mode, data.min_std)
                                          for k in self.state_keys})
-        sdim = sum(n.dim for n in self.state_norm.values())
+        sdim = sum(cast(Normalizer, n).dim for n in self.state_norm.values())
         self.state_mlp = nn.Sequential(nn.Linear(sdim, cfg.state_hidden), nn.SiLU(),
                                        nn.Linear(cfg.state_hidden, cfg.state_hidden))
         self.task = TaskEncoder(tasks, cfg.task_dim, cfg.task_encoder, cfg.task_model, task_features)
@@ -69,11 +72,26 @@ class ObsEncoder(nn.Module):
         self.proj = nn.Sequential(nn.Linear(total, out_dim), nn.SiLU(), nn.Linear(out_dim, out_dim))
 
     def forward(self, batch: dict) -> torch.Tensor:
-        feats = [self.images[v](batch[f"{v}_image"]) for v in self.views]
+        # a cached feature of a frozen encoder (features.py) stands in for its image where the batch has one
+        # (only a FrozenSceneEncoder's features are cached)
+        feats = [cast("FrozenSceneEncoder", self.images[v]).project(batch[f"{v}_feat"]) if f"{v}_feat" in batch
+                 else self.images[v](batch[f"{v}_image"]) for v in self.views]
         states = torch.cat([self.state_norm[k](batch[k]) for k in self.state_keys], dim=-1)
         feats.append(self.state_mlp(states))
         feats.append(self.task(batch["task_index"]))
         return self.proj(torch.cat(feats, dim=-1))
+
+
+class FMTerms(TypedDict):
+    """``FlowPolicy.fm_terms``: the flow-matching quantities of a batch (``reps`` draws per sample)."""
+
+    a_star: torch.Tensor
+    x_t: torch.Tensor
+    u: torch.Tensor
+    v: torch.Tensor
+    t: torch.Tensor
+    cond: torch.Tensor
+    reps: int
 
 
 class FlowPolicy(nn.Module):
@@ -105,7 +123,7 @@ class FlowPolicy(nn.Module):
         t = flow.sample_time(n, m.time_beta_a, m.time_beta_b, m.time_scale, m.time_offset, generator, device)
         return noise, t
 
-    def fm_terms(self, batch: dict, noise: torch.Tensor, t: torch.Tensor) -> dict[str, torch.Tensor]:
+    def fm_terms(self, batch: dict, noise: torch.Tensor, t: torch.Tensor) -> FMTerms:
         """Noise may hold R draws per sample (R·B rows, sample-major repeats): the observation is encoded
         once and each draw is one more flow-matching term for it (``noise_samples``)."""
         a_star = self.action_norm(batch["actions"])
@@ -177,7 +195,7 @@ class Gate(nn.Module):
                                  nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, out))
         init = min(max(init, 1e-3), 1 - 1e-3)
         with torch.no_grad():  # default weights (a shrunken last layer would starve the hidden layers of
-            self.net[-1].bias.fill_(float(torch.logit(torch.tensor(init))))  # gradient), α starts at init
+            cast(nn.Linear, self.net[-1]).bias.fill_(float(torch.logit(torch.tensor(init))))  # gradient), α starts at init
 
     def forward(self, cond: torch.Tensor, a_base: torch.Tensor) -> torch.Tensor:
         """-> α of shape (B,1,1) (scalar gate) or (B,K,1) (per step)."""
@@ -187,6 +205,9 @@ class Gate(nn.Module):
 
 class GERP(nn.Module):
     """Gated Egocentric Residual Policy (paper eq. 2–3): frozen base + egocentric branch + gate."""
+
+    # A FlowPolicy exactly where ``internal_base`` (then registered as a submodule), else any BasePolicy.
+    base: BasePolicy
 
     def __init__(self, base: BasePolicy, model: ModelConfig, data: DataConfig, tasks: Sequence[str],
                  stats: NormStats, task_features: torch.Tensor | None = None):
@@ -206,8 +227,8 @@ class GERP(nn.Module):
         self.gate = Gate(self.residual.hidden, data.chunk, ACTION_DIM, model.gate_hidden, model.gate == "per_step",
                          model.gate_init)
         if self.internal_base and not (
-                torch.equal(base.action_norm.scale.cpu(), self.action_norm.scale.cpu())
-                and torch.equal(base.action_norm.offset.cpu(), self.action_norm.offset.cpu())):
+                torch.equal(cast(FlowPolicy, base).action_norm.scale.cpu(), self.action_norm.scale.cpu())
+                and torch.equal(cast(FlowPolicy, base).action_norm.offset.cpu(), self.action_norm.offset.cpu())):
             raise ValueError("GERP over an internal base must use the base's action statistics")
 
     @property
@@ -229,8 +250,6 @@ class GERP(nn.Module):
         self.freeze_base()  # the base stays in eval mode while the branch trains
         return self
 
-    def trainable_parameters(self) -> list[nn.Parameter]:
-        return [p for n, p in self.named_parameters() if not n.startswith("base.") and p.requires_grad]
 
     @torch.no_grad()
     def base_action(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -239,7 +258,7 @@ class GERP(nn.Module):
             b = batch["actions"].shape[0] if "actions" in batch else batch["state_wrist"].shape[0]
             noise = torch.randn(b, self.chunk, self.action_dim, generator=generator,
                                 device=self.action_norm.scale.device)
-            raw = self.base.predict_chunk(batch, noise=noise)
+            raw = cast(FlowPolicy, self.base).predict_chunk(batch, noise=noise)
         else:
             raw = self.base.predict_chunk(batch, generator=generator)
         return self.action_norm(raw.to(self.action_norm.scale.device, torch.float32))
@@ -288,13 +307,14 @@ class GERP(nn.Module):
         steps = self.mcfg.flow_steps
         cond_r = self.residual.obs(batch)
         if stacked is not None and self.internal_base:
-            cond_b = self.base.obs(batch)
-            both = euler_sample([self.base, self.residual], [cond_b, cond_r],
+            base = cast(FlowPolicy, self.base)
+            cond_b = base.obs(batch)
+            both = euler_sample([base, self.residual], [cond_b, cond_r],
                                 torch.stack([noise_base, noise_res]), steps, expert=stacked)
             a_b, a_r = both[0], both[1]
         else:
             if self.internal_base:
-                a_b = self.base.sample_normalized(batch, noise_base)
+                a_b = cast(FlowPolicy, self.base).sample_normalized(batch, noise_base)
             else:
                 a_b = self.action_norm(self.base.predict_chunk(batch).to(torch.float32))
             a_r = euler_sample([self.residual], [cond_r], noise_res[None], steps)[0]
@@ -305,7 +325,7 @@ class GERP(nn.Module):
         if not self.internal_base:
             return None
         try:
-            return FlowExpert.stack([self.base.expert, self.residual.expert])
+            return FlowExpert.stack([cast(FlowPolicy, self.base).expert, self.residual.expert])
         except ValueError:
             return None
 
