@@ -26,6 +26,12 @@ is often the one after the frame), at 0 % and 5 % loss. The baseline run side by
 with ``merge_delay_ms = 0`` (merge each frame at once): what the delay buys in pairing and head images,
 and what it costs in latency. If benchmarks/results/edge.baseline.json exists (the results of an
 earlier version), its figures are printed next to these.
+
+Camera CPU per frame, MJPG passthrough vs decode + re-encode (issue 16): ``V4L2Camera`` on the emulated
+MJPG capture device (``emulated-v4l2://``, the backend's own code; its JPEGs are encoded up front, so
+the emulator costs nothing per frame) and the edge's ``JpegEncoder.encode_frame``, side by side in this
+process: the camera's JPEG sent as it is, against OpenCV decoding the buffer (``raw=0``, what every
+frame cost before) and the edge encoding it again at q80. Thread CPU time, 640x480.
 """
 
 from __future__ import annotations
@@ -35,7 +41,6 @@ import json
 import os
 import platform
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -47,22 +52,12 @@ import numpy as np
 
 from egoguide.hw.emulate import write_rig_config
 from egoguide.hw.headset import Trajectory
+from egoguide.hw.testing import EGOGUIDE, RigPorts
 from egoguide.protocol import EdgeFrame, Missing
 from egoguide.protocol.transport import open_transport
 
 RESULTS = Path(__file__).resolve().parent / "results" / "edge.json"
 BASELINE = RESULTS.with_name("edge.baseline.json")
-EGO = [sys.executable, "-m", "egoguide.cli.main"]
-
-
-def free_ports(n: int) -> list[int]:
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
 
 
 def pct(xs, q):
@@ -73,9 +68,9 @@ def run_condition(name: str, loss: float, merge_delay_ms: float, head_image_hz: 
                   measure_s: float, workdir: Path) -> dict[str, Any]:
     d = workdir / name
     d.mkdir(parents=True)
-    hs, guid, ctrl, ex, ws = free_ports(5)
-    ports = {"headset": hs, "guidance": guid, "control": ctrl, "exumi": ex}
-    cfg = write_rig_config(d, ("127.0.0.1", ws), ports, "synthetic://?width=640&height=480&fps=20",
+    rig = RigPorts.free()
+    hs, guid, ws = rig.headset, rig.guidance, rig.workstation
+    cfg = write_rig_config(d, ("127.0.0.1", ws), rig.as_dict(), "synthetic://?width=640&height=480&fps=20",
                            str(d / "metrics.json"), extra=f"\n[merge]\nmerge_delay_ms = {merge_delay_ms}\n")
     listener = open_transport(f"udp://?bind=127.0.0.1:{ws}")
     link = d / "encoder.tty"
@@ -87,7 +82,7 @@ def run_condition(name: str, loss: float, merge_delay_ms: float, head_image_hz: 
     def spawn(tag, argv):
         f = open(d / f"{tag}.log", "wb")
         logs.append(f)
-        p = subprocess.Popen(EGO + argv, stdout=f, stderr=subprocess.STDOUT, env=env)
+        p = subprocess.Popen(EGOGUIDE + argv, stdout=f, stderr=subprocess.STDOUT, env=env)
         procs.append((tag, p))
         return p
 
@@ -210,6 +205,37 @@ ROWS = [
 ]
 
 
+def camera_cpu(frames: int = 200, width: int = 640, height: int = 480) -> dict[str, Any]:
+    """CPU ms per frame of the edge's camera path (read + wire JPEG), both ways, interleaved in rounds."""
+    import time
+
+    from egoguide.hw.camera import JpegEncoder, open_camera
+
+    url = f"emulated-v4l2://?width={width}&height={height}&fps=1000&fourcc=MJPG&quality=80"
+    ways = {"passthrough": (url, True), "decode + re-encode": (url + "&raw=0", False)}
+    cams = {k: open_camera(u) for k, (u, _) in ways.items()}
+    encs = {k: JpegEncoder(80, passthrough=pt) for k, (_, pt) in ways.items()}
+    spent = {k: 0.0 for k in ways}
+    for c in cams.values():
+        c.open()
+    try:
+        for _ in range(frames // 20):
+            for k in ways:
+                t0 = time.thread_time()
+                for _ in range(20):
+                    encs[k].encode_frame(cams[k].read())
+                spent[k] += time.thread_time() - t0
+    finally:
+        for c in cams.values():
+            c.close()
+    n = (frames // 20) * 20
+    out = {k: {"cpu_ms_per_frame": 1e3 * spent[k] / n, "passed_through": encs[k].passed,
+               "encoded": encs[k].encoded} for k in ways}
+    out["ratio"] = out["decode + re-encode"]["cpu_ms_per_frame"] / max(out["passthrough"]["cpu_ms_per_frame"], 1e-9)
+    out["frames"], out["size"] = n, f"{width}x{height}"
+    return out
+
+
 def table(results: list[dict[str, Any]]) -> str:
     rows = [("", *[r["condition"] for r in results])] + [(name, *[fn(r) for r in results]) for name, fn in ROWS]
     widths = [max(len(str(row[i])) for row in rows) for i in range(len(rows[0]))]
@@ -221,7 +247,14 @@ def table(results: list[dict[str, Any]]) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="shorter runs (about 70 s)")
+    ap.add_argument("--camera-only", action="store_true", help="only the camera CPU comparison (seconds)")
     args = ap.parse_args()
+    cam = camera_cpu(100 if args.quick else 400)
+    print(f"camera path CPU per {cam['size']} frame: passthrough {cam['passthrough']['cpu_ms_per_frame']:.3f} ms, "
+          f"decode + re-encode {cam['decode + re-encode']['cpu_ms_per_frame']:.3f} ms "
+          f"({cam['ratio']:.1f}x), {cam['frames']} frames each\n")
+    if args.camera_only:
+        return 0
     warm, meas = (4.0, 8.0) if args.quick else (5.0, 20.0)
     # (label, loss, merge_delay_ms (None: the default), head images per second)
     conditions = [("loss 0 %", 0.0, None, 72.0), ("loss 5 %", 0.05, None, 72.0),
@@ -274,7 +307,7 @@ def main() -> int:
         "setup": {"headset_hz": 72, "camera_hz": 20, "camera": "synthetic 640x480, JPEG q80", "offset_ms": 250,
                   "skew_ppm": 50, "latency_ms": 1, "jitter_ms": "uniform 0..3 each way", "warmup_s": warm,
                   "measure_s": meas, "merge_delay_ms": default_delay},
-        "results": [strip(r) for r in results], "goals": goals,
+        "results": [strip(r) for r in results], "goals": goals, "camera_cpu": cam,
     }, indent=2, default=float))
     print(f"wrote {RESULTS}")
     return 0

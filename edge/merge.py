@@ -37,6 +37,7 @@ import numpy as np
 from egoguide.common.geometry import interpolate_pose
 from egoguide.common.ringbuffer import TimeRing
 from egoguide.protocol import EdgeFrame, HeadsetPacket, Image, Missing, Pose
+from egoguide.protocol.messages import CLOCK_UNCERTAINTY_UNKNOWN
 
 Sample = tuple[int, HeadsetPacket]
 IMAGE_STREAM_STALE_NS = 500_000_000  # no head image taken within this long: the image stream has stopped
@@ -230,7 +231,11 @@ class Merger:
             left = (deadline_ns - now) / 1e9
             if left <= 0 or ring is None:
                 return False
-            if ring.wait_for(lambda r=ring, v=v: r.version != v, left) and h.images.version == vi:
+
+            def changed(r: TimeRing[HeadsetPacket] = ring, v: int = v) -> bool:
+                return r.version != v
+
+            if ring.wait_for(changed, left) and h.images.version == vi:
                 # A packet's image is stored just after its sample: give the link thread a moment.
                 time.sleep(0.0005)
 
@@ -297,4 +302,6 @@ class Merger:
             kw.update(clock_offset_ns=h.offset_ns(t_ns) or 0, clock_uncertainty_ns=h.uncertainty_ns(t_ns))
         elif h is not None and native:
             kw.update(clock_offset_ns=h.offset_ns(t_ns) or 0)
+        if missing & Missing.CLOCK_UNSYNCED:  # no bound known: never 0, which reads as exact (SPEC §5.2)
+            kw["clock_uncertainty_ns"] = CLOCK_UNCERTAINTY_UNKNOWN
         return EdgeFrame(index=index, t_ns=t_ns, wrist_image=wrist_image, missing=int(missing), **kw)

@@ -112,7 +112,8 @@ class EdgeService:
         self.gripper: RotarySampler | None = None
         self.camera: CameraStream | None = None
         self.camera_delay_ns = 0  # camera-to-pose delay (latency file), subtracted from capture times
-        self.jpeg = JpegEncoder(cfg.camera.jpeg_quality, *(cfg.resize() or (None, None)))
+        w, h = cfg.resize() or (None, None)
+        self.jpeg = JpegEncoder(cfg.camera.jpeg_quality, w, h, passthrough=cfg.camera.jpeg_passthrough)
         self.merger: Merger | None = None
         self.forwarded = {"Guidance": 0, "RecorderEvent": 0, "TaskList": 0}
         self.last_guidance_t = 0
@@ -182,7 +183,7 @@ class EdgeService:
                     cal = GripperCalibration.load(cfg.encoder.calibration)
                 except FileNotFoundError:
                     log.warning("no gripper calibration at %s: frames carry the raw angle but no width "
-                                "(run: egoguide calibrate gripper --output %s)", cfg.encoder.calibration,
+                                "(run: egoguide calibrate gripper --out %s)", cfg.encoder.calibration,
                                 cfg.encoder.calibration)
                 except (CalibrationError, OSError) as e:
                     log.error("gripper calibration unusable: %s", e)
@@ -365,7 +366,7 @@ class EdgeService:
             self._last_capture_t = f.t_ns
             t = f.t_ns - self.camera_delay_ns
             try:
-                image = self.jpeg.encode(f.image)
+                image = self.jpeg.encode_frame(f)
             except Exception as e:  # noqa: BLE001 - one bad frame must not end the stream
                 self.errors.add("jpeg", str(e))
         else:
@@ -496,6 +497,7 @@ class EdgeService:
             if raw:
                 out[k]["values"] = xs
         out["merge_counts"] = dict(self.merger.counts) if self.merger else {}
+        out["jpeg"] = {"passed_through": self.jpeg.passed, "encoded": self.jpeg.encoded, "refused": self.jpeg.refused}
         out["queue"] = {**self.queue_stats, "merge_delay_ms": self.cfg.merge.merge_delay_ms,
                         "early_release": self.cfg.merge.early_release, "max_queue": self.cfg.merge.max_queue}
         out["headset"] = self.headset.summary() if self.headset else {}

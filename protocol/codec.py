@@ -37,6 +37,7 @@ from egoguide.protocol.errors import (
 from egoguide.protocol.limits import DEFAULT_LIMITS, Limits
 from egoguide.protocol.messages import MESSAGE_TYPES
 from egoguide.protocol.schema import BLOB_PLACEHOLDER
+from egoguide.protocol.structure import first_error
 
 PROTOCOL_MAJOR = 1
 PROTOCOL_MINOR = 0
@@ -47,7 +48,8 @@ ENVELOPE_KEYS = ("v", "type", "src", "epoch", "seq", "t", "clk", "body")
 _ENVELOPE_GET = operator.itemgetter(*ENVELOPE_KEYS)
 _V_CURRENT = (PROTOCOL_MAJOR, PROTOCOL_MINOR)  # msgpack packs a tuple as an array; a constant allocates nothing
 _VERSIONS = {m: (PROTOCOL_MAJOR, m) for m in range(16)}
-_TYPES = MESSAGE_TYPES  # (msgpack yields ints >= -2^63, so t needs only its upper bound checked)
+# Any: the codec functions messages.message attaches to each class are not in its type.
+_TYPES: dict[str, Any] = MESSAGE_TYPES  # (msgpack yields ints >= -2^63, so t needs only its upper bound checked)
 _MAX_ID = 9223372036854775807  # seq and epoch: 0 .. 2^63-1 (C#: long, never negative)
 _INT64_MIN = -9223372036854775808
 _new = object.__new__
@@ -74,13 +76,21 @@ class Envelope:
 
     @property
     def type(self) -> str:
-        return self.msg.TYPE  # type: ignore[no-any-return]
+        t: str = self.msg.TYPE
+        return t
 
 
 def _key_bytes(key: bytes | bytearray | str | None) -> bytes | None:
+    """The key as bytes: ``bytes``/``bytearray`` are the raw key; a ``str`` is the key in hex (what a key
+    file holds, SPEC.md §3.2), never its characters' bytes. None or empty: no key."""
     if key is None or len(key) == 0:
         return None
-    return key.encode() if isinstance(key, str) else bytes(key)
+    if isinstance(key, str):
+        try:
+            return bytes.fromhex(key.strip())
+        except ValueError:
+            raise ValueError("a key given as str must be hex digits (pass bytes for a raw key)") from None
+    return bytes(key)
 
 
 # One Packer per thread: reusing it saves about half a microsecond per message over msgpack.packb.
@@ -89,16 +99,17 @@ _local = threading.local()
 
 def _packer() -> msgpack.Packer:
     try:
-        return _local.packer  # type: ignore[no-any-return]
+        return _local.packer
     except AttributeError:
         _local.packer = msgpack.Packer(use_bin_type=True)
-        return _local.packer  # type: ignore[no-any-return]
+        return _local.packer
 
 
 def _pack(env: dict[str, Any]) -> bytes:
     """Pack with this thread's Packer; an integer msgpack cannot hold (beyond int64/uint64) is a FieldError."""
     try:
-        return _packer().pack(env)  # type: ignore[no-any-return]
+        packed: bytes = _packer().pack(env)  # (msgpack has no type hints: Any)
+        return packed
     except OverflowError:
         raise FieldError("an integer field is outside the int64 range") from None
 
@@ -150,6 +161,7 @@ def encode(
             and _INT64_MIN <= t_ns <= _MAX_ID and 0 <= minor <= 255):
         raise _bad_envelope(sender, seq, t_ns, clock, epoch, minor)
     blobs: list[bytes] = []
+    packed: bytes
     env = {"v": _V_CURRENT if minor == PROTOCOL_MINOR else (PROTOCOL_MAJOR, minor), "type": tname,
            "src": sender, "epoch": epoch, "seq": seq, "t": t_ns, "clk": clock, "body": None}
     k = None if key is None or not key else _key_bytes(key)
@@ -166,7 +178,7 @@ def encode(
         packed = _pack(env)
     if not blobs:
         if k is None:
-            return packed  # type: ignore[no-any-return]
+            return packed
         chunks = [packed]
     else:
         spliced = _splice(packed, blobs)
@@ -216,8 +228,13 @@ def _no_ext(code: int, data: bytes) -> Any:
     raise FieldError(f"msgpack extension type {code} is not used by this protocol")
 
 
-def _unpack_error(e: Exception, n: int, limits: Limits) -> ProtocolError:
+def _unpack_error(e: Exception, data: bytes, limits: Limits) -> ProtocolError:
     """Map whatever msgpack raised to the ProtocolError subclass for its cause."""
+    n = len(data)
+    # The order of the checks is SPEC.md §10.1's (the first problem in byte order), not msgpack's.
+    found = first_error(data, limits)
+    if found is not None:
+        return found
     if isinstance(e, ProtocolError):
         return e
     if isinstance(e, msgpack.ExtraData):
@@ -277,12 +294,12 @@ def _envelope_error(env: dict[str, Any], data: bytes, limits: Limits) -> Protoco
     src, clk, seq, epoch, t = env["src"], env["clk"], env["seq"], env["epoch"], env["t"]
     if type(src) is not str:
         return FieldError("envelope: src (sender id) must be a string")
-    if len(src) > limits.max_sender_id:
-        return OversizeError(f"envelope: sender id of {len(src)} chars > limit {limits.max_sender_id}")
+    if len(src.encode()) > limits.max_sender_id:
+        return OversizeError(f"envelope: sender id of {len(src.encode())} bytes > limit {limits.max_sender_id}")
     if type(clk) is not str:
         return FieldError("envelope: clk (clock id) must be a string")
-    if len(clk) > limits.max_sender_id:
-        return OversizeError(f"envelope: clock id of {len(clk)} chars > limit {limits.max_sender_id}")
+    if len(clk.encode()) > limits.max_sender_id:
+        return OversizeError(f"envelope: clock id of {len(clk.encode())} bytes > limit {limits.max_sender_id}")
     if type(seq) is not int or not (0 <= seq <= _MAX_ID):
         return FieldError("envelope: seq must be an integer in 0..2^63-1")
     if type(epoch) is not int or not (0 <= epoch <= _MAX_ID):
@@ -331,11 +348,11 @@ def decode_envelope(
     # A declared array/map length makes msgpack pre-allocate, so it is capped by the bytes present too.
     al, ml = limits.max_list, limits.max_map
     try:
-        env = _unpackb(data, raw=False, strict_map_key=True, max_str_len=limits._str_bytes,  # type: ignore[attr-defined]
+        env = _unpackb(data, raw=False, strict_map_key=True, max_str_len=limits.max_string,
                        max_bin_len=n, max_array_len=al if al < n else n, max_map_len=ml if ml < n else n,
                        max_ext_len=n, ext_hook=_no_ext)
     except Exception as e:  # every failure of msgpack is bad input
-        raise _unpack_error(e, n, limits) from None
+        raise _unpack_error(e, data, limits) from None
     if type(env) is not dict:
         raise ProtocolError(f"envelope is not a map (got {type(env).__name__})")
     # Fast path: one combined test of a well-formed envelope; _envelope_error explains a refusal.
@@ -354,7 +371,8 @@ def decode_envelope(
     ms = limits.max_sender_id
     if not (cls is not None and type(v) is list and len(v) == 2 and v[0] == 1 and type(v[0]) is int
             and type(v[1]) is int and v[1] >= 0
-            and type(src) is str and len(src) <= ms and type(clk) is str and len(clk) <= ms
+            and type(src) is str and len(src) <= ms and src.isascii() and type(clk) is str and len(clk) <= ms
+            and clk.isascii()
             and type(seq) is int and 0 <= seq <= _MAX_ID and type(epoch) is int and 0 <= epoch <= _MAX_ID
             and type(t) is int and t <= _MAX_ID and data[0] == 0x80 + len(env)):
         err = _envelope_error(env, data, limits)
@@ -370,9 +388,9 @@ def decode_envelope(
             raise AuthError("envelope: tag malformed or not the last entry")
     elif authenticated:  # the trailing bytes looked like a tag but the envelope has none
         raise AuthError("envelope: missing HMAC tag but a key is configured")
-    msg = cls._from_body(body, limits, tname)  # type: ignore[attr-defined]
+    msg = cls._from_body(body, limits, tname)
     if _msg_only:
-        return msg  # type: ignore[no-any-return]
+        return msg  # type: ignore[no-any-return]  # decode()'s path: the bare message, not an Envelope
     out: Any = _new(_EnvelopeBuilder)
     out.msg = msg
     out.sender = src
@@ -384,7 +402,8 @@ def decode_envelope(
     out.authenticated = authenticated
     out.size = n
     out.__class__ = Envelope
-    return out  # type: ignore[no-any-return]
+    env_out: Envelope = out  # an _EnvelopeBuilder that has become an Envelope
+    return env_out
 
 
 def decode(

@@ -7,25 +7,26 @@ timestamp carries its own clock id). Poses are ``Pose`` (metres + unit quaternio
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
-from egoguide.protocol.schema import build_codec, one_of, register_struct, rng, wire_encoder
+from egoguide.protocol.schema import one_of, register_struct, rng, struct_codec, wire_encoder
 from egoguide.protocol.types import Image, Pose
 
 MESSAGE_TYPES: dict[str, type] = {}
 
 
-def message(name: str):
+def message(name: str) -> Callable[[type], type]:
     """Register a dataclass as a protocol message type named ``name`` on the wire."""
 
     def deco(cls: type) -> type:
-        cls.TYPE = name  # type: ignore[attr-defined]
-        enc, dec = build_codec(cls)
-        cls._to_body = staticmethod(enc)  # type: ignore[attr-defined]
-        cls._from_body = staticmethod(dec)  # type: ignore[attr-defined]
-        cls._to_wire = staticmethod(wire_encoder(cls))  # type: ignore[attr-defined]  # the codec's fast path
-        cls._to_wire_checked = staticmethod(wire_encoder(cls, checked=True))  # type: ignore[attr-defined]
+        # TYPE first: the codec's error paths are named after it.
+        cls.TYPE = name  # type: ignore[attr-defined]  # added to the class here, not declared by it
+        enc, dec = struct_codec(cls)
+        hooks = {"_to_body": enc, "_from_body": dec, "_to_wire": wire_encoder(cls),  # _to_wire: the fast path
+                 "_to_wire_checked": wire_encoder(cls, checked=True)}
+        for attr, fn in hooks.items():  # what codec.py calls
+            setattr(cls, attr, staticmethod(fn))
         if name in MESSAGE_TYPES:
             raise RuntimeError(f"duplicate message type {name}")
         MESSAGE_TYPES[name] = cls
@@ -59,6 +60,10 @@ class Missing(enum.IntFlag):
     def names(self) -> list[str]:
         return [m.name.lower() for m in Missing if m in self and m.name]
 
+
+# EdgeFrame.clock_uncertainty_ns while the headset clock is not synced (Missing.CLOCK_UNSYNCED set): no
+# bound is known, and clock_offset_ns is at best a one-way guess. Any negative value reads as this.
+CLOCK_UNCERTAINTY_UNKNOWN = -1
 
 RECORD_STATES = ("idle", "recording", "stopped")
 
@@ -99,7 +104,7 @@ class EdgeFrame:
     gripper_width_m: float | None = None
     encoder_raw: int | None = None
     clock_offset_ns: int = 0  # headset clock - edge clock, as estimated
-    clock_uncertainty_ns: int = 0
+    clock_uncertainty_ns: int = 0  # bound on that estimate; CLOCK_UNCERTAINTY_UNKNOWN (-1) while unsynced
     recording: bool = False
     partial: bool = False
     task: str = ""
@@ -242,17 +247,13 @@ class TaskList:
     current: str = ""
 
 
-def body_of(msg: Any) -> dict[str, Any]:
-    return msg._to_body(msg)
-
-
 Message = (
     HeadsetPacket | EdgeFrame | Guidance | DeviceStatus | RecorderEvent | TimeSyncRequest | TimeSyncReply
     | RobotState | RobotCommand | Heartbeat | TaskList
 )
 
 __all__ = [
-    "MESSAGE_TYPES", "Buttons", "Missing", "HeadsetPacket", "EdgeFrame", "Guidance", "DeviceInfo",
+    "MESSAGE_TYPES", "Buttons", "Missing", "CLOCK_UNCERTAINTY_UNKNOWN", "HeadsetPacket", "EdgeFrame", "Guidance", "DeviceInfo",
     "DeviceStatus", "RecorderEvent", "TimeSyncRequest", "TimeSyncReply", "RobotState", "RobotTarget",
     "RobotCommand", "Heartbeat", "TaskList", "Message", "Pose", "Image",
 ]

@@ -8,6 +8,12 @@ dataclass built as a plain object whose ``__class__`` is then set (a third of th
 ``__init__``). That keeps encode+decode within a small factor of bare msgpack while every field is
 still validated (benchmarks/protocol.py measures the factor).
 
+Why generated and not a table read by a loop (issue 13): a table-driven codec with the same checks,
+byte-identical output and identical errors was measured against this one side by side in
+benchmarks/protocol.py (EdgeFrame with two 40 KB JPEGs, encode+decode): 2.6-3.3x bare msgpack against
+2.2-3.1x here, its body decoder and lean encoder about twice as slow (9 us vs 4.5 us, 4.4 us vs 2.3 us
+on a shared 2-core box). It missed the 1.5x bound, so the faster one stays.
+
 The decoder validates as it converts, so an accepted message is always a valid one. There are two
 encoders: the checking one runs every check a receiver runs except the size limits (``encode(...,
 validate=True)``); the lean one, the default, checks only what is cheap (NaN/inf, poses, enumerations,
@@ -117,7 +123,8 @@ def _enc_str_slow(x: Any, name: str) -> str:
 
 def _enc_seq_slow(x: Any, name: str) -> list[Any]:
     if isinstance(x, np.ndarray) and x.ndim == 1:
-        return x.tolist()
+        items: list[Any] = x.tolist()
+        return items
     _bad_type(x, name, "a list")
 
 
@@ -144,22 +151,12 @@ def _post_init_failed(e: Exception, name: str) -> typing.NoReturn:
 # Field metadata ---------------------------------------------------------------------------------
 def rng(lo: float | None = None, hi: float | None = None) -> dict[str, Any]:
     """Field metadata: the value must lie in [lo, hi] (either bound may be None)."""
-
-    def check(v: Any, name: str) -> None:
-        if (lo is not None and v < lo) or (hi is not None and v > hi):
-            _out_of_range(v, name, lo, hi)
-
-    return {"range": (lo, hi), "check": check}
+    return {"range": (lo, hi)}
 
 
 def one_of(*allowed: str) -> dict[str, Any]:
     """Field metadata: the (string) value must be one of ``allowed``."""
-
-    def check(v: Any, name: str) -> None:
-        if v not in allowed:
-            _not_one_of(v, name, allowed)
-
-    return {"one_of": tuple(allowed), "check": check}
+    return {"one_of": tuple(allowed)}
 
 
 # Introspection (docs, SPEC tables, the JSON form, the fuzzer) -------------------------------------
@@ -258,6 +255,7 @@ class _Gen:
             "_PoseBuilder": _types._PoseBuilder, "_SIDE": DEFAULT_LIMITS.max_image_side,
             "_Q_LO": _types._Q_LO, "_Q_HI": _types._Q_HI, "_UNIT_LO": _types.UNIT_LO, "_UNIT_HI": _types.UNIT_HI, "_IMAGE_KEYS": _types._IMAGE_KEYS,
             "_jpeg_size": _types.jpeg_size, "_types": _types, "ImageError": ImageError, "_bad_str": _bad_str, "_bad_bytes": _bad_bytes, "_bad_map": _bad_map,
+            "_strip_nil": _strip_nil, "_FieldError": FieldError,
         }
         self.n = 0
 
@@ -272,7 +270,7 @@ class _Gen:
         exec(code, self.ns)
         fn = self.ns[fname]
         fn.__source__ = src  # for debugging: print(cls._from_body.__source__)
-        return fn  # type: ignore[no-any-return]
+        return fn  # type: ignore[no-any-return]  # whatever exec defined: a function by construction
 
     # decode: lines that validate and convert the wire value in variable ``x`` (path expr ``p``,
     # evaluated only on an error branch)
@@ -364,8 +362,7 @@ class _Gen:
             return [f"{ind}{x} = {fn}({x}, lim, {p})"]
         raise TypeError(f"unsupported field type {tp!r}")
 
-    def checks(self, info: FieldInfo, p: str, ind: str, check: Callable[..., Any] | None,
-               x: str = "x") -> list[str]:
+    def checks(self, info: FieldInfo, p: str, ind: str, x: str = "x") -> list[str]:
         out = []
         if info.range is not None:
             lo, hi = info.range
@@ -376,8 +373,6 @@ class _Gen:
             allowed = self.const(frozenset(info.choices), "choices")
             names = self.const(info.choices, "names")
             out += [f"{ind}if {x} not in {allowed}:", f"{ind}    _not_one_of({x}, {p}, {names})"]
-        elif check is not None:
-            out += [f"{ind}{self.const(check, 'check')}({x}, {p})"]
         return out
 
     # encode: lines that validate and convert the attribute value in ``x``
@@ -539,18 +534,28 @@ class _Gen:
             dl.append("    try:")
             dl += [f"        f{k} = v[{info.name!r}]" for k, info in wire]
             dl += ["    except KeyError:", f"        {wvars} = {get_slow}(v, name)"]
+        # nil for a field that has a default means the default (SPEC.md §4): not tested on the accepting
+        # path; a nil there fails its type check, and the handler retries with such nils removed.
+        defaulted = frozenset(i.name for i in infos if i.wire and not i.required and not i.optional)
+        fl: list[str] = []
         for k, info in enumerate(infos):
             f = dc_fields[info.name]
             if not info.wire:
-                dl.append(f"    f{k} = {default_src(f)}")
+                fl.append(f"    f{k} = {default_src(f)}")
                 continue
             p = f"name + {'.' + info.name!r}"
             tp = _unwrap_optional(info.type)
             var = f"f{k}"
-            body = self.dec(tp, p, "        ", var) + self.checks(
-                info, p, "        ", dict(f.metadata).get("check"), var)
-            dl.append(f"    if {var} is not None:" if info.optional else "    if True:")
-            dl += body
+            body = self.dec(tp, p, "        ", var) + self.checks(info, p, "        ", var)
+            fl.append(f"    if {var} is not None:" if info.optional else "    if True:")
+            fl += body
+        if defaulted:
+            dl.append("    try:")
+            dl += ["    " + line for line in fl]
+            dl += ["    except _FieldError:", f"        _v = _strip_nil(v, {self.const(defaulted, 'defaulted')})",
+                   "        if _v is None:", "            raise", "        return _self_dec(_v, lim, name)"]
+        else:
+            dl += fl
         dl.append(f"    o = _new({c})")
         if slotted:
             for k, info in enumerate(infos):
@@ -570,22 +575,20 @@ class _Gen:
                    "    except (ValueError, TypeError, AssertionError) as e:", "        _post_init_failed(e, name)"]
         dl.append("    return o")
         dec = self.define("\n".join(dl) + "\n", "_dec")
-        dec.field_names = frozenset(i.name for i in infos if i.wire)  # type: ignore[attr-defined]
+        self.ns["_self_dec"] = dec
         return dec
 
     def encoder(self, cls: type) -> BodyEncoder:
         infos = fields_of(cls)
-        dc_fields = {f.name: f for f in dataclasses.fields(cls)}
         label = getattr(cls, "TYPE", cls.__name__)
         b = ", blobs" if self.blob else ""
         el = [f"def _enc(o{b}, name={label!r}):", "    d = {}"]
         for info in infos:
             if not info.wire:
                 continue
-            f = dc_fields[info.name]
             p = f"name + {'.' + info.name!r}"
             tp = _unwrap_optional(info.type)
-            body = self.enc(tp, p, "        ") + self.checks(info, p, "        ", dict(f.metadata).get("check"))
+            body = self.enc(tp, p, "        ") + self.checks(info, p, "        ")
             body.append(f"        d[{info.name!r}] = x")
             el.append(f"    x = o.{info.name}")
             if info.optional:  # None travels as nil, so every field is always present (decoder fast path)
@@ -603,14 +606,11 @@ class _Gen:
         raises the precise FieldError), but NaN/inf, poses (finite, unit quaternion), enumerations
         and ranges are still checked. Built as one dict display."""
         infos = [i for i in fields_of(cls) if i.wire]
-        dc_fields = {f.name: f for f in dataclasses.fields(cls)}
         label = getattr(cls, "TYPE", cls.__name__)
         el = [f"def _enc(o, blobs, name={label!r}):"]
         for k, info in enumerate(infos):
-            f = dc_fields[info.name]
             p = f"name + {'.' + info.name!r}"
             tp = _unwrap_optional(info.type)
-            check = dict(f.metadata).get("check")
             if tp in (int, bool, str, bytes):
                 body = []
             elif tp is float:
@@ -644,7 +644,7 @@ class _Gen:
                 ]
             else:
                 body = self.enc(tp, p, "        ")
-            body += self.checks(info, p, "        ", check)
+            body += self.checks(info, p, "        ")
             if not body:
                 el.append(f"    f{k} = o.{info.name}")
                 continue
@@ -684,6 +684,13 @@ def _bad_bytes(x: Any, lim: Limits, name: str) -> typing.NoReturn:
     if type(x) is not bytes:
         _bad_type(x, name, "bytes")
     _long("byte string", len(x), lim.max_array_bytes, name)
+
+
+def _strip_nil(v: dict[str, Any], defaulted: frozenset[str]) -> dict[str, Any] | None:
+    """``v`` without the nil values of fields that have a default (nil = absent = the default), or None
+    if it has none (the error that led here is a real one)."""
+    out = {k: x for k, x in v.items() if not (x is None and k in defaulted)}
+    return out if len(out) < len(v) else None
 
 
 def _bad_map(x: Any, lim: Limits, name: str) -> typing.NoReturn:
@@ -742,11 +749,6 @@ def wire_encoder(cls: type, checked: bool = False) -> BodyEncoder:
     the lean one the codec uses by default, or (``checked``) the one that runs every check."""
     c = _codecs(cls)
     return c[1] if checked else c[3]
-
-
-def build_codec(cls: type) -> tuple[BodyEncoder, BodyDecoder]:
-    """``encode(obj) -> dict`` and ``decode(wire, limits, name) -> obj`` for a message dataclass."""
-    return struct_codec(cls)
 
 
 def register_struct(cls: type) -> None:

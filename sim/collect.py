@@ -64,6 +64,9 @@ class CollectConfig:
     encoder_model: str = ""
     memory_dir: str = ""  # "" = OUT/guidance
     filters: dict[str, Any] = field(default_factory=dict)  # FilterConfig overrides
+    # "habit": the demonstrator's own starts; "trials": episode i is evaluation trial i's layout, started
+    # where trials start (label replay, sim/replay.py)
+    layouts: str = "habit"
 
 
 @dataclass
@@ -96,7 +99,17 @@ class CollectResult:
     session: str
     episodes: list[EpisodeTruth]
     seconds: float
-    frames: int
+    frames: int  # every frame made (streamed to the recorder or scored as a candidate start)
+
+    @property
+    def stored_frames(self) -> int:
+        """Frames in the store (and its catalog, and an export of every episode)."""
+        return sum(e.frames for e in self.episodes)
+
+    @property
+    def recorded_frames(self) -> int:
+        """Frames made while recording (the recorder should store every one)."""
+        return sum(e.recorded_steps for e in self.episodes)
 
     @property
     def accepted(self) -> int:
@@ -240,8 +253,17 @@ def collect(cfg: CollectConfig, progress: Callable[[EpisodeTruth, CollectResult]
                    background=False, clock_ns=clock_ns, wall=wall)
     starts = GuidedStarts(scorer, budget_s=cfg.budget_s, seconds_per_candidate=cfg.seconds_per_candidate) \
         if scorer is not None else None
-    sim = Collector(cfg.task, cfg.mode, seed=cfg.seed, partial=cfg.partial, rate_hz=cfg.rate_hz, images=True,
-                    image_size=cfg.image_size, starts=starts)
+    if cfg.layouts == "trials":
+        if cfg.mode != "unguided" or cfg.partial:
+            raise ValueError("--layouts trials collects full unguided demonstrations of the evaluation layouts")
+        from egoguide.sim.replay import TrialCollector
+
+        sim: Collector = TrialCollector(cfg.task, seed=cfg.seed, rate_hz=cfg.rate_hz, image_size=cfg.image_size)
+    elif cfg.layouts != "habit":
+        raise ValueError("layouts must be 'habit' or 'trials'")
+    else:
+        sim = Collector(cfg.task, cfg.mode, seed=cfg.seed, partial=cfg.partial, rate_hz=cfg.rate_hz, images=True,
+                        image_size=cfg.image_size, starts=starts)
     truth_path = out / "sim" / "episodes.jsonl"
     truth_path.parent.mkdir(exist_ok=True)
     result = CollectResult(out, session, [], 0.0, 0)
@@ -379,8 +401,8 @@ def dataset_coverage(stores: dict[str, str | Path], encoder: str = "builtin", en
         for name, root in stores.items():
             store = Store(root, readonly=True)
             try:
-                rows = store.catalog.episodes(task=task, accepted=True)
-                eps = [store.load_episode(r.id) for r in rows]
+                found = store.catalog.episodes(task=task, accepted=True)
+                eps = [store.load_episode(r.id) for r in found]
                 try:
                     feats[name], poses[name] = dataset_features(eps, meter)
                     first = [np.asarray(ep.wrist_pose[0], dtype=float) for ep in eps if len(ep)]

@@ -17,7 +17,9 @@ simulated world -> devices -> edge -> transport -> workstation, and guidance com
   (the defaults match the emulated rig's gripper calibration).
 
 Poses in the headset packets are in the sim's world frame (z up, metres; see tasks.py); the head pose
-is the head camera's optical frame, the wrist pose the tool frame.
+is the head camera's optical frame, the wrist pose the controller's: the tool frame itself, or with a
+``controller_mount`` (T_controller_tool, ``sim headset --controller-mount handeye.json``) the tool
+pose through the inverse of that mount, as a real Quest controller clamped to the gripper reports it.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from egoguide.common.camera_model import CameraModel, load_camera
-from egoguide.common.geometry import matrix_to_pose
+from egoguide.common.geometry import matrix_to_pose, pose_inv
 from egoguide.common.registry import DeviceURL
 from egoguide.hw.camera.base import Camera, CameraError, CameraFrame
 from egoguide.hw.headset.emulator import HeadsetEmulator, HeadsetEmulatorConfig
@@ -128,8 +130,14 @@ class SimHeadsetEmulator(HeadsetEmulator):
     """``HeadsetEmulator`` whose samples come from a ``SimRig`` (and whose guidance goes to it)."""
 
     def __init__(self, config: HeadsetEmulatorConfig, rig: SimRig, out: Any = None,
-                 head_camera: str = "head") -> None:
+                 head_camera: str = "head", controller_mount: np.ndarray | None = None) -> None:
         cfg = config
+        # T_controller_tool: where the tool point sits in the controller's frame. The headset tracks
+        # the controller, so what it streams is T_world_tool · T_controller_tool⁻¹ (None: the
+        # controller is the tool point, an ideally mounted rig).
+        mount = None if controller_mount is None else np.asarray(controller_mount, dtype=float)
+        self.controller_mount = mount
+        self._mount_inv = None if mount is None else pose_inv(mount)
         if not cfg.task:
             cfg.task = rig.world.task.name
         super().__init__(cfg, out=out, on_message=self._on_message)
@@ -154,7 +162,8 @@ class SimHeadsetEmulator(HeadsetEmulator):
             img = self._jpeg.encode(np.ascontiguousarray(rgb[..., ::-1]))  # the encoder takes BGR
             h_img = self.clock.at(t_img)
         return HeadsetPacket(
-            t_ns=h, head=matrix_to_pose(s.head_pose), wrist=matrix_to_pose(s.wrist_pose),
+            t_ns=h, head=matrix_to_pose(s.head_pose), wrist=matrix_to_pose(
+                s.wrist_pose if self._mount_inv is None else s.wrist_pose @ self._mount_inv),
             recording=s.recording, partial=s.partial, task=s.task or self.cfg.task,
             head_image=img, head_image_t_ns=h_img if img is not None else None)
 
@@ -178,6 +187,9 @@ def _addr(u: DeviceURL) -> Addr:
 
 class SimCamera(Camera):
     backend = "sim"
+    # Frames carry the world's time (``mono_ns`` on the link): the monotonic clock of the bridge's host,
+    # where the simulated robot runs. A runner converts only ``"local"`` stamps (StreamFeed).
+    clock_domain = "bridge"
 
     def __init__(self, addr: Addr = ("127.0.0.1", DEFAULT_PORT), camera: str = "wrist", width: int = 640,
                  height: int = 480, fps: float = 20.0, model: CameraModel | None = None, wait_s: float = 2.0,

@@ -29,8 +29,9 @@ from egoguide.workstation.config import WorkstationConfig
 from egoguide.workstation.consumers import ConsumerContext, FrameConsumer, load_consumer
 from egoguide.workstation.ingest import Ingest
 from egoguide.workstation.recorder import Recorder
-from egoguide.workstation.sessionlog import SessionLog
+from egoguide.workstation.sessionlog import SessionLog, floors_for_store
 from egoguide.workstation.store import Store
+from egoguide.workstation.toolpoint import ToolPoint
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +66,8 @@ class WorkstationDaemon:
     def start(self) -> None:
         cfg = self.cfg
         self._loop_thread = threading.current_thread()
+        # handeye.json: the controller pose becomes the tool point at ingest (workstation/toolpoint.py)
+        self.tool_point = ToolPoint.from_files(cfg.ingest.tool_calibration, cfg.ingest.tool_calibrations)
         self.store = Store(cfg.store_path, cfg.store)
         for rep in self.store.status.recovered:
             log.warning("recovered %s: %s", rep.episode_id, rep.note)
@@ -77,11 +80,18 @@ class WorkstationDaemon:
             from egoguide.workstation.dashboard import DashboardService
 
             self.consumers.append(DashboardService(cfg.dashboard, daemon=self))
+        notes = _SessionNotes(self)  # each episode's start (guided, scene, ...) into the session log
         self.recorder = Recorder(self.store, cfg.recorder, cfg.filters, on_event=self._on_event,
-                                 consumers=self.consumers)
+                                 consumers=[*self.consumers, notes], episode_meta=self.tool_point.episode_meta)
         self.session = self.recorder.session
-        self.session_log = (SessionLog(cfg.session_dir, self.session, cfg.session_log.max_file_mb)
+        # The store's free-space floor governs the session log too (usually the same disk), with
+        # margins that leave the store room to start and finalise episodes (floors_for_store).
+        log_floor, log_resume = floors_for_store(cfg.store.min_free_mb, cfg.store.reserve_mb)
+        self.session_log = (SessionLog(cfg.session_dir, self.session, cfg.session_log.max_file_mb,
+                                       min_free_mb=log_floor, resume_free_mb=log_resume)
                             if cfg.session_log.enabled else None)
+        if self.session_log is not None:  # what the session is travels in its log (egoguide replay)
+            self.session_log.describe(session_description(cfg, self.session, self.consumers, self.tool_point))
         for url in cfg.ingest.urls:
             self.transports.append(open_transport(url, key=self.key, sender=cfg.name, clock="workstation"))
         if cfg.ingest.lcm_url:
@@ -93,7 +103,7 @@ class WorkstationDaemon:
                                           subscribe=None, channel_prefix=cfg.ingest.channel_prefix)
         self.ingest = Ingest(self.recorder, self.consumers, own_name=cfg.name, session_log=self.session_log,
                              key=self.key, republish=self._republish if self.bus is not None else None,
-                             channel_prefix=cfg.ingest.channel_prefix)
+                             channel_prefix=cfg.ingest.channel_prefix, tool_point=self.tool_point)
         self.sync_server = TimeSyncServer(_Replier(self))
         ctx = ConsumerContext(publish=self.publish, store=self.store, recorder_state=self.recorder.state)
         for c in self.consumers:
@@ -153,7 +163,7 @@ class WorkstationDaemon:
         fds: dict[int, Transport | None] = {self._wake_r.fileno(): None}
         for t in self.transports:
             try:
-                fds[t.fileno()] = t  # type: ignore[attr-defined]
+                fds[t.fileno()] = t  # type: ignore[attr-defined]  # not every Transport has one (AttributeError: skipped)
             except (AttributeError, OSError):
                 pass
         try:
@@ -161,15 +171,15 @@ class WorkstationDaemon:
         except InterruptedError:
             ready = []
         for fd in ready:
-            t = fds[fd]
-            if t is None:
+            src = fds[fd]
+            if src is None:
                 try:
                     while self._wake_r.recv(4096):
                         pass
                 except (BlockingIOError, OSError):
                     pass
             else:
-                n += self._drain(t)
+                n += self._drain(src)
         self._flush_outq()
         self._housekeeping()
         return n
@@ -224,9 +234,13 @@ class WorkstationDaemon:
         if now - self._last_house >= 1.0:
             self._last_house = now
             assert self.store is not None
-            if self.store.status.disk_full or not self.store.status.reserve_present:
-                self.store.ensure_reserve()
-            self.store.refresh_free()
+            for t in self.transports:
+                if isinstance(t, UdpTransport):
+                    # recv(timeout=0) with nothing queued lets stale partial messages expire (and be
+                    # counted); a flood of fragments that never complete is otherwise held and
+                    # never shows until the next datagram arrives.
+                    self._drain(t)
+            self.store.housekeeping()
         self.svc.tick(self.status_line())
 
     # -- sending --------------------------------------------------------------------------------
@@ -266,7 +280,7 @@ class WorkstationDaemon:
                 if isinstance(t, UdpTransport) and addr is not None:
                     data = t.encoder.encode(msg)
                     ok = t.send_encoded(data, addr) > 0
-                elif t is not None and t is self.bus:  # the edge publishes on the bus: answer there
+                elif t is self.bus and t is not None:  # the edge publishes on the bus: answer there
                     ok = t.send(msg) > 0
             except Exception as e:  # a send error must not reach the recorder or the loop
                 self.send_errors += 1
@@ -303,7 +317,7 @@ class WorkstationDaemon:
         if self.bus is None or self.bus_is_ingest or env.type not in self.cfg.ingest.republish:
             return
         try:
-            self.bus.send_encoded(data, channel)  # type: ignore[attr-defined]
+            self.bus.send_encoded(data, channel)  # type: ignore[attr-defined]  # an lcm:// or memq:// LcmTransport
         except Exception as e:
             self.send_errors += 1
             log.debug("republish failed: %s", e)
@@ -316,10 +330,11 @@ class WorkstationDaemon:
         recording = [r for r, s in rec.states().items() if s == "recording"]
         parts.append(f"{len(self.ingest.links)} rig(s)" + (f", recording {','.join(recording)}" if recording else ""))
         s = rec.stats
-        parts.append(f"{s.accepted} accepted, {s.rejected} rejected, {s.interrupted} interrupted")
+        parts.append(f"{s.accepted} accepted, {s.rejected} rejected, {s.interrupted} interrupted"
+                     + (f", {s.fragments} fragments" if s.fragments else ""))
         if st is not None:
             parts.append(("DISK FULL: not recording, " if st.disk_full else "") + f"{st.free_bytes / 1e9:.1f} GB free")
-        bad = sum(t.stats.malformed + t.stats.unauthenticated + t.stats.replayed for t in self.transports)
+        bad = sum(bad_packets(t) for t in self.transports)
         if bad:
             parts.append(f"{bad} bad packets")
         if self.session_log is not None and self.session_log.error:
@@ -332,6 +347,48 @@ class WorkstationDaemon:
             if line:
                 parts.append(line)
         return " | ".join(parts)
+
+
+def bad_packets(t: Transport) -> int:
+    """What reached us and was refused: undecodable, unauthenticated, replayed, and messages lost in
+    reassembly (never-completing, inconsistent or evicted fragments: a UDP transport counts those
+    in its reassembler, not in ``malformed``)."""
+    st = t.stats
+    reasm = getattr(t, "reassembler", None)
+    return st.malformed + st.unauthenticated + st.replayed + (reasm.stats.dropped if reasm is not None else 0)
+
+
+def session_description(cfg: WorkstationConfig, session: str, consumers: list[FrameConsumer],
+                        tool_point: ToolPoint) -> dict[str, Any]:
+    """The session log's description of a session (``SessionLog.describe``; ``egoguide replay``)."""
+    from dataclasses import asdict
+
+    rec = asdict(cfg.recorder)
+    rec["session"] = session
+    if rec.get("guided") is None:
+        rec["guided"] = "auto"
+    return {"session": session, "host": socket.gethostname(), "workstation": cfg.name, "started_at": time.time(),
+            "recorder": rec, "filters": cfg.filters.as_dict(),
+            "consumers": [getattr(c, "name", type(c).__name__) for c in consumers],
+            "consumer_config": list(cfg.consumers), "tool_calibration": tool_point.identities()}
+
+
+class _SessionNotes(FrameConsumer):
+    """Writes each episode's start into the session log (the recorder's own view of it)."""
+
+    name = "session-notes"
+
+    def __init__(self, d: WorkstationDaemon) -> None:
+        self.d = d
+
+    def offer_frame(self, rig: str, frame: Any) -> None:
+        pass
+
+    def episode_started(self, rig: str, episode_id: str, meta: dict[str, Any]) -> None:
+        if self.d.session_log is not None:
+            self.d.session_log.note("episode", rig=rig, id=episode_id, **{
+                k: meta.get(k) for k in ("first_index", "guided", "scene", "operator", "task", "partial", "start",
+                                         "epoch", "tool_calibration")})
 
 
 class _Replier:

@@ -1,6 +1,7 @@
 """Ingest: what happens to each message that arrives, shared by the live daemon and ``egoguide replay``.
 
-    message ──▶ session log (LCM log format) ──▶ recorder (EdgeFrame) ──▶ frame consumers (guidance)
+    message ──▶ session log (LCM log format) ──▶ tool point (EdgeFrame.wrist_pose: controller → tool)
+                                             ──▶ recorder (EdgeFrame) ──▶ frame consumers (guidance)
                                              └─▶ per-rig link state (DeviceStatus, address, latency)
                                              └─▶ republish callback (LCM bus), when given
 
@@ -22,6 +23,7 @@ from egoguide.protocol.clocksync import ClockSyncEstimator
 from egoguide.workstation.consumers import FrameConsumer
 from egoguide.workstation.recorder import Recorder
 from egoguide.workstation.sessionlog import SessionLog
+from egoguide.workstation.toolpoint import ToolPoint
 
 log = logging.getLogger(__name__)
 
@@ -60,8 +62,11 @@ class Ingest:
     def __init__(self, recorder: Recorder, consumers: Iterable[FrameConsumer] = (), *, own_name: str = "",
                  session_log: SessionLog | None = None, key: bytes | str | None = None,
                  republish: Callable[[str, bytes, Envelope], None] | None = None,
-                 channel_prefix: str = "") -> None:
+                 channel_prefix: str = "", tool_point: ToolPoint | None = None) -> None:
         self.recorder = recorder
+        # The controller pose becomes the tool point here: after the session log (which keeps the
+        # raw controller pose), before the recorder and the consumers (workstation/toolpoint.py).
+        self.tool_point = tool_point or ToolPoint()
         self.consumers = list(consumers)
         self.own_name = own_name
         self.session_log = session_log
@@ -115,6 +120,7 @@ class Ingest:
             lk.frames += 1
             lk.epoch = env.epoch
             self._latency(lk, msg, recv_t_ns)
+            msg = self.tool_point.apply(rig, msg)
             self.recorder.feed(rig, msg, recv_t_ns=recv_t_ns, wall=wall_s, epoch=env.epoch)
             for c in self.consumers:
                 try:

@@ -6,7 +6,7 @@
     jpeg = JpegEncoder(quality=80).encode(frame.image)   # protocol Image
 
 Backends: ``v4l2://DEVICE`` (OpenCV/V4L2), ``video://FILE`` (plays a file), ``synthetic://`` (a moving
-scene). The simulated world adds its own with ``CAMERAS.register("sim", "egoguide.sim.camera:open_sim")``
+scene), ``emulated-v4l2://`` (the V4L2 backend's code on an emulated MJPG device). The simulated world adds its own with ``CAMERAS.register("sim", "egoguide.sim.camera:open_sim")``
 (a factory taking a ``DeviceURL`` and returning a ``Camera``) or the ``egoguide.camera`` entry-point group.
 """
 
@@ -21,9 +21,10 @@ CAMERAS: Registry[Camera] = Registry("camera", {
     "v4l2": "egoguide.hw.camera.opencv:open_v4l2",
     "video": "egoguide.hw.camera.opencv:open_video",
     "synthetic": "egoguide.hw.camera.synthetic:open_synthetic",
+    "emulated-v4l2": "egoguide.hw.camera.v4l2_emulator:open_emulated_v4l2",
     "sim": "egoguide.sim.devices:open_sim_camera",
 }, needs={"v4l2": "opencv-python-headless", "video": "opencv-python-headless",
-          "synthetic": "opencv-python-headless"})
+          "synthetic": "opencv-python-headless", "emulated-v4l2": "opencv-python-headless"})
 
 
 def open_camera(url: str | DeviceURL) -> Camera:

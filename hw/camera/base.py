@@ -8,7 +8,6 @@ backoff after an unplug; ``JpegEncoder`` (jpeg.py) makes the wire image.
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -21,20 +20,51 @@ class CameraError(DeviceError):
     code = "camera"
 
 
-@dataclass(frozen=True, slots=True)
 class CameraFrame:
-    t_ns: int  # capture time, time.monotonic_ns() clock
-    image: np.ndarray  # H x W x 3, uint8, BGR (OpenCV order)
-    index: int  # frames delivered by this camera since it was opened
-    timestamp_source: str = "capture"  # "driver" (kernel buffer time) or "capture" (when read returned)
+    """One frame. ``image`` is BGR uint8 (H x W x 3, OpenCV order). A camera that delivers compressed
+    frames (a UVC camera in MJPG mode) hands out its own JPEG bytes as ``jpeg`` and no pixels: ``image``
+    decodes them on first use, so a consumer that only forwards the JPEG (the edge) never decodes."""
+
+    __slots__ = ("t_ns", "index", "timestamp_source", "jpeg", "_image", "_size")
+
+    def __init__(self, t_ns: int, image: np.ndarray | None, index: int, timestamp_source: str = "capture",
+                 jpeg: bytes | None = None, size: tuple[int, int] | None = None) -> None:
+        if image is None and jpeg is None:
+            raise ValueError("a camera frame needs pixels or JPEG bytes")
+        self.t_ns = t_ns  # capture time, time.monotonic_ns() clock
+        self.index = index  # frames delivered by this camera since it was opened
+        self.timestamp_source = timestamp_source  # "driver" (kernel buffer time) or "capture" (read returned)
+        self.jpeg = jpeg  # the device's own JPEG (checked: it has a frame header of ``size``), or None
+        self._image = image
+        if size is None:
+            size = (int(image.shape[1]), int(image.shape[0])) if image is not None else (0, 0)
+        self._size = size
+
+    @property
+    def image(self) -> np.ndarray:
+        if self._image is None:
+            from egoguide.hw.camera.jpeg import decode_jpeg
+
+            assert self.jpeg is not None
+            self._image = decode_jpeg(self.jpeg)
+        return self._image
+
+    @property
+    def decoded(self) -> bool:
+        """True once pixels exist (delivered so, or decoded on demand)."""
+        return self._image is not None
 
     @property
     def width(self) -> int:
-        return int(self.image.shape[1])
+        return self._size[0]
 
     @property
     def height(self) -> int:
-        return int(self.image.shape[0])
+        return self._size[1]
+
+    def __repr__(self) -> str:
+        kind = "jpeg" if self.jpeg is not None else "bgr"
+        return f"CameraFrame(t_ns={self.t_ns}, {self.width}x{self.height} {kind}, index={self.index})"
 
 
 class Camera(abc.ABC):

@@ -26,7 +26,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 from egoguide.common.ringbuffer import TimeRing, rate_from_times
 from egoguide.common.service import ErrorCounter
@@ -45,9 +45,10 @@ from egoguide.protocol import (
     is_exumi,
     parse_exumi,
 )
-from egoguide.protocol.channels import EXUMI_PORT, HEADSET_GUIDANCE_PORT, HEADSET_PORT
+from egoguide.protocol.channels import EXUMI_PORT, HEADSET_PORT
 from egoguide.protocol.clocksync import ClockSyncConfig, ClockSyncEstimator, TimeSyncClient
 from egoguide.protocol.transport import open_transport
+from egoguide.protocol.transport.udp import UdpTransport
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +61,10 @@ class HeadsetLinkConfig:
     bind: Addr = ("0.0.0.0", HEADSET_PORT)
     exumi_bind: Addr | None = ("0.0.0.0", EXUMI_PORT)  # None: no exUMI socket
     address: str = ""  # the headset's IP; "" = learn it from its packets
-    guidance_port: int = HEADSET_GUIDANCE_PORT
+    # Where replies (Guidance, RecorderEvent, TaskList, TimeSyncRequest) go: 0 = the source port of the
+    # headset's packets (a Unity app on an ephemeral port gets them); a port = always that one, for apps
+    # that send from one socket and listen on another. The exUMI text path has its own socket and is unchanged.
+    guidance_port: int = 0
     sync_fast_hz: float = 10.0
     sync_slow_hz: float = 5.0  # two tiny datagrams per exchange; more exchanges, better min-RTT picks
     clock_jump_ms: float = 250.0
@@ -117,8 +121,8 @@ class HeadsetLink:
                  transport: Any = None) -> None:
         self.cfg = cfg = config or HeadsetLinkConfig()
         self.key = key
-        self.transport = transport or open_transport(
-            f"udp://?bind={cfg.bind[0]}:{cfg.bind[1]}", key=key, sender=cfg.sender, clock="edge", limits=cfg.limits)
+        self.transport: UdpTransport = transport or cast(UdpTransport, open_transport(  # udp:// opens one
+            f"udp://?bind={cfg.bind[0]}:{cfg.bind[1]}", key=key, sender=cfg.sender, clock="edge", limits=cfg.limits))
         self._send_lock = threading.Lock()
         self._sender = _LockedSender(self.transport, self._send_lock)
         self.exumi_sock: socket.socket | None = None
@@ -138,7 +142,8 @@ class HeadsetLink:
         self.exumi_samples: TimeRing[HeadsetPacket] = TimeRing(cfg.capacity)  # edge clock
         self.stats = HeadsetStats()
         self.errors = ErrorCounter("headset", logger=log)
-        self.headset_addr: Addr | None = (cfg.address, cfg.guidance_port) if cfg.address else None
+        self.headset_addr: Addr | None = (
+            (cfg.address, cfg.guidance_port) if cfg.address and cfg.guidance_port else None)
         self.last_packet_t = 0  # edge clock, any packet
         self.last_native_t = 0  # edge clock, the last HeadsetPacket
         self.last_packet: HeadsetPacket | None = None
@@ -147,6 +152,9 @@ class HeadsetLink:
         self._oneway: deque[tuple[int, int]] = deque(maxlen=256)  # (recv_t, t_h - recv_t)
         self._jump_votes = 0
         self._recv_times: deque[int] = deque(maxlen=200)
+        # The receive thread appends to these deques while status and merge threads read them, and
+        # iterating a deque that changes raises: _times_lock guards _recv_times, _clock_lock _oneway.
+        self._times_lock = threading.Lock()
         self._latency: deque[int] = deque(maxlen=256)  # recv_t - to_local(t_h), for wait deadlines
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -160,7 +168,7 @@ class HeadsetLink:
     # -- lifecycle ---------------------------------------------------------------------------------
     @property
     def local_addr(self) -> Addr:
-        return self.transport.local_addr  # type: ignore[no-any-return]
+        return self.transport.local_addr
 
     @property
     def exumi_addr(self) -> Addr | None:
@@ -224,12 +232,16 @@ class HeadsetLink:
             self.stats.other += 1
 
     def _learn_addr(self, addr: Addr | None) -> None:
-        if self.cfg.address or addr is None:
+        """Replies go to the address the headset's packets come from (its IP unless ``address`` fixes
+        it; its source port unless ``guidance_port`` fixes it)."""
+        if addr is None or (self.cfg.address and self.cfg.guidance_port):
             return
-        want = (addr[0], self.cfg.guidance_port)
+        if self.cfg.address and addr[0] != self.cfg.address:
+            return  # a fixed headset: packets from elsewhere do not redirect its replies
+        want = (addr[0], self.cfg.guidance_port or int(addr[1]))
         if self.headset_addr != want:
             if self.headset_addr is not None:
-                log.info("headset moved from %s to %s", self.headset_addr[0], addr[0])
+                log.info("headset moved from %s:%d to %s:%d", *self.headset_addr, *want)
             self.headset_addr = want
             with self._clock_lock:
                 self.sync.addr = want
@@ -238,7 +250,8 @@ class HeadsetLink:
         self.stats.packets += 1
         self.last_packet_t = recv_t
         self.last_native_t = recv_t
-        self._recv_times.append(recv_t)
+        with self._times_lock:
+            self._recv_times.append(recv_t)
         self._check_clock(p.t_ns, recv_t)
         latest = self.samples.latest()
         if latest is not None and p.t_ns < latest[0]:
@@ -268,14 +281,17 @@ class HeadsetLink:
             self.errors.add("clock_jump", f"headset clock moved by {(d - ref) / 1e6:+.1f} ms; re-synchronising")
             self.samples.clear()
             self.images.clear()
-            self._oneway.clear()
+            with self._clock_lock:
+                self._oneway.clear()
             self._latency.clear()
             self._jump_votes = 0
             self._new_sync()
-            self._oneway.append((recv_t, d))
+            with self._clock_lock:
+                self._oneway.append((recv_t, d))
             return
         self._jump_votes = 0
-        self._oneway.append((recv_t, d))
+        with self._clock_lock:
+            self._oneway.append((recv_t, d))
 
     def _oneway_offset(self) -> int | None:
         if not self._oneway:
@@ -308,7 +324,8 @@ class HeadsetLink:
                 continue
             self.stats.exumi += 1
             self.last_packet_t = now
-            self._recv_times.append(now)
+            with self._times_lock:
+                self._recv_times.append(now)
             if not self.exumi_samples.push(now, p):
                 self.stats.duplicates += 1
 
@@ -344,18 +361,6 @@ class HeadsetLink:
             off = self._oneway_offset()
         return remote_t - (off or 0)
 
-    def arrival_latency_ns(self, quantile: float = 0.9) -> int:
-        """How long after its sample time a packet typically arrives (edge clock), for wait deadlines."""
-        lat = sorted(self._latency)
-        if not lat:
-            return 5_000_000
-        return max(0, lat[min(len(lat) - 1, int(quantile * len(lat)))])
-
-    def sample_period_ns(self) -> int:
-        pts = self.samples.last_two()
-        snap = self.samples.between(pts[-1][0] - 200_000_000, pts[-1][0]) if pts else []
-        gaps = sorted(b[0] - a[0] for a, b in zip(snap, snap[1:], strict=False))
-        return gaps[len(gaps) // 2] if gaps else 13_888_889
 
     # -- send --------------------------------------------------------------------------------------
     def forward(self, msg: Any) -> bool:
@@ -384,7 +389,9 @@ class HeadsetLink:
             state = "degraded"
         else:
             state = "ok"
-        rate = rate_from_times([t for t in self._recv_times if now - t < 2e9], now)
+        with self._times_lock:
+            times = list(self._recv_times)
+        rate = rate_from_times([t for t in times if now - t < 2e9], now)
         bad = ts.malformed + ts.unauthenticated + ts.replayed + self.stats.exumi_bad
         last = self.errors.last_error or ts.last_error
         if state == "down":

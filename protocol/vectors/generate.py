@@ -45,6 +45,7 @@ from egoguide.protocol import (
     decode_envelope,
     encode,
 )
+from egoguide.protocol.messages import CLOCK_UNCERTAINTY_UNKNOWN
 from egoguide.protocol.pretty import envelope_to_jsonable
 
 TEST_KEY = bytes(range(32))  # 000102...1f: the documented test key (SPEC.md §3.2); never use it on a rig
@@ -124,6 +125,9 @@ def good_messages() -> list[tuple[str, Any, dict[str, Any]]]:
             pairing_error_ns=3_000_000, gripper_width_m=0.0425, encoder_raw=2047, clock_offset_ns=-250_000_000,
             clock_uncertainty_ns=400_000, recording=True, task="pick-cup", buttons=1, missing=0),
          {**ed, "seq": 1234, "t_ns": T0 + 5}),
+        ("edge_frame_unsynced", EdgeFrame(index=3, t_ns=80_000_000_000, wrist_image=wrist_img,
+                                          clock_offset_ns=-249_000_000, clock_uncertainty_ns=CLOCK_UNCERTAINTY_UNKNOWN,
+                                          missing=2 | 4 | 8 | 32 | 64), {**ed, "seq": 3, "t_ns": T0 + 16}),
         ("edge_frame_missing", EdgeFrame(index=1235, t_ns=81_050_000_000, wrist_image=wrist_img,
                                          missing=2 | 4 | 8 | 32), {**ed, "seq": 1235, "t_ns": T0 + 6}),
         ("guidance", Guidance(
@@ -165,7 +169,8 @@ def _env(type_: str, body: dict[str, Any], *, v: list[int] | None = None, seq: i
 
 
 def _pack(obj: Any) -> bytes:
-    return msgpack.packb(obj, use_bin_type=True)
+    packed: bytes = msgpack.packb(obj, use_bin_type=True)  # (msgpack has no type hints)
+    return packed
 
 
 def hand_made() -> list[tuple[str, bytes, str]]:
@@ -182,7 +187,32 @@ def hand_made() -> list[tuple[str, bytes, str]]:
     env = _env("HeadsetPacket", {}, seq=3)
     env32 = _pack({k: val for k, val in env.items() if k != "body"})
     env32 = bytes([env32[0] + 1]) + env32[1:] + _pack("body") + body32
+    dup_task = _pack(_env("HeadsetPacket", {**minimal_hp, "task": "first"}, seq=6))
+    dup_task = dup_task[:-1 - len("first")]  # (the body is last: drop its "task" value...)
+    body_at = dup_task.rindex(b"\xa4body") + 5
+    dup_task = dup_task[:body_at] + bytes([dup_task[body_at] + 1]) + dup_task[body_at + 1:] \
+        + _pack("first") + _pack("task") + _pack("second")
     return [
+        ("headset_packet_nil_defaults", _pack(_env("HeadsetPacket", {
+            **minimal_hp, "head_valid": None, "wrist_valid": None, "buttons": None, "trigger": None,
+            "recording": None, "partial": None, "task": None, "head_image": None, "head_image_t_ns": None}, seq=7)),
+         "every field that has a default sent as nil (MessagePack-CSharp writes null strings and arrays as "
+         "nil): nil means the default"),
+        ("task_list_nil_current", _pack(_env("TaskList", {"tasks": ["a", "b"], "current": None}, seq=8,
+                                             src="ws", clk="workstation")), "current as nil: the default \"\""),
+        ("device_status_nil_defaults", _pack(_env("DeviceStatus", {"devices": [
+            {"name": "camera", "state": None, "rate_hz": None, "last_error": None}], "status": None}, seq=9,
+            src="edge-01", clk="edge")), "nil for defaulted fields of a nested map (DeviceInfo) too"),
+        ("headset_packet_duplicate_body_key", dup_task,
+         "the body holds 'task' twice: in a body the last occurrence wins (the envelope refuses repeats)"),
+        ("headset_packet_nan_in_unknown_field", _pack(_env("HeadsetPacket", {
+            **minimal_hp, "gaze": [float("nan"), float("inf")], "extra": {"x": float("nan")}}, v=[1, 2], seq=10)),
+         "NaN and infinity inside unknown fields of a newer minor: never looked at, accepted"),
+        ("headset_packet_utf8_limit", _pack(_env("HeadsetPacket", {**minimal_hp, "task": "\u00e9" * 128}, seq=11)),
+         "a task of 128 characters and exactly 256 UTF-8 bytes: at the max_string limit, accepted"),
+        ("headset_packet_dht_before_sof", _pack(_env("HeadsetPacket", {**minimal_hp, "head_image": {
+            "fmt": "jpeg", "w": 40, "h": 24, "data": _dht_first_jpeg(40, 24)}, "head_image_t_ns": 5}, seq=12)),
+         "a JPEG whose Huffman tables (C4) come before its frame header (C0): the size is the C0's"),
         ("headset_packet_minimal", _pack(_env("HeadsetPacket", minimal_hp, seq=1)),
          "only the required fields: every other field takes its default"),
         ("edge_frame_minimal", _pack(_env("EdgeFrame", {"index": 7, "t_ns": 9}, seq=2, src="edge-01", clk="edge")),
@@ -197,6 +227,25 @@ def hand_made() -> list[tuple[str, bytes, str]]:
             route="wifi-5g")), "a newer minor version (1.7) with an unknown body field and an unknown "
                                "envelope key: both ignored"),
     ]
+
+
+TAG_PREFIX = b"\xa3tag\xc4\x20"
+
+
+def _fake_sof_jpeg() -> bytes:
+    """SOI, then DHT (C4), JPG (C8) and DAC (CC) segments laid out like a 32x24 frame header, then SOS."""
+    fake = struct.pack(">HBHHB", 11, 8, 24, 32, 1) + b"\x01\x11\x00"
+    return b"\xff\xd8" + b"".join(b"\xff" + bytes([m]) + fake for m in (0xC4, 0xC8, 0xCC)) \
+        + b"\xff\xda\x00\x08\x01\x01\x00\x00\x3f\x00\x00\xff\xd9"
+
+
+def _dht_first_jpeg(width: int, height: int) -> bytes:
+    """tiny_jpeg with its Huffman tables (C4) moved before the frame header (C0): still a valid JPEG."""
+    j = tiny_jpeg(width, height, seed=3)
+    sof = j.index(b"\xff\xc0")
+    sos = j.index(b"\xff\xda")
+    dht = j.index(b"\xff\xc4")
+    return j[:sof] + j[dht:sos] + j[sof:dht] + j[sos:]
 
 
 def bad_vectors() -> list[tuple[str, bytes, str, str, bytes | None]]:
@@ -216,6 +265,8 @@ def bad_vectors() -> list[tuple[str, bytes, str, str, bytes | None]]:
     deep_env = _pack(_env("Heartbeat", {"role": "x"}))
     deep_env = deep_env[:-2] + b"\x91" * 2000 + b"\x01"
     int_key: dict[Any, Any] = {1: "x"}
+    hb = _pack(_env("Heartbeat", {"role": "x"}))
+    hb9 = _pack(_env("Heartbeat", {"role": "x"}, route="wifi"))  # 9 entries: an unknown envelope key last
     dup = _pack(_env("Heartbeat", {"role": "x"}))
     # the same key twice: a map header one larger, then "seq" again at the end
     dup = bytes([dup[0] + 1]) + dup[1:] + _pack("seq") + _pack(99)
@@ -264,9 +315,43 @@ def bad_vectors() -> list[tuple[str, bytes, str, str, bytes | None]]:
             "fmt": "jpeg", "w": 5000, "h": 24, "data": img.data}})), "image",
          "width 5000 > max_image_side", None),
         ("bad_long_string", _pack(_env("HeadsetPacket", {**hp, "task": "x" * 300})), "oversize",
-         "a 300-character string > max_string (256)", None),
-        ("bad_huge_array", _pack(_env("TaskList", {"tasks": []}))[:-1] + b"\xdd\xff\xff\xff\xff", "oversize",
-         "an array declaring 2^32-1 items in a tiny message", None),
+         "a 300-byte string > max_string (256 bytes)", None),
+        ("bad_huge_array", _pack(_env("TaskList", {"tasks": []}))[:-1] + b"\xdd\xff\xff\xff\xff", "truncated",
+         "an array declaring 2^32-1 items in a tiny message: a count the bytes left cannot hold is truncated, "
+         "before the max_list limit is looked at (SPEC §10.1 stage 3)", None),
+        ("bad_long_array", _pack(_env("TaskList", {"tasks": ["t"] * 1025})), "oversize",
+         "1025 items, all present: > max_list (1024)", None),
+        ("bad_long_string_cut", _pack(_env("HeadsetPacket", {**hp, "task": "x" * 300}))[:-200], "truncated",
+         "a 300-byte string cut short: truncated wins over its oversize", None),
+        ("bad_long_utf8_string", _pack(_env("HeadsetPacket", {**hp, "task": "\u00e9" * 129})), "oversize",
+         "129 characters but 258 UTF-8 bytes: string limits count UTF-8 bytes", None),
+        ("bad_utf8_then_truncated", _pack(_env("Heartbeat", {"role": "x", "status": "yz"})).replace(
+            b"\xa1x", b"\xa1\xff")[:-1], "invalid",
+         "a string that is not UTF-8, then the message ends early: the first problem in byte order wins", None),
+        ("bad_map_short", bytes([hb[0] + 1]) + hb[1:],
+         "truncated", "an envelope map header declaring one entry more than follows", None),
+        ("bad_map_long", bytes([hb9[0] - 1]) + hb9[1:], "invalid",
+         "an envelope map header declaring one entry fewer than follow: the last entry is trailing bytes", None),
+        ("bad_version_beats_all", _pack({"v": [2, 0], "type": "Teleport", "body": 5}), "version",
+         "another major version, an unknown type and missing keys: version is checked first", None),
+        ("bad_missing_key_beats_unknown_type", _pack({k: v for k, v in _env("Teleport", {}).items() if k != "src"}),
+         "field", "an unknown type without 'src': missing envelope keys are checked before the type", None),
+        ("bad_missing_field_beats_nan", _pack(_env("HeadsetPacket", {"t_ns": 1, "head": hp["head"],
+                                                                    "trigger": float("nan")})),
+         "field", "a required field absent and a NaN: absent required fields are checked before any value", None),
+        ("bad_table_order", _pack(_env("HeadsetPacket", {**hp, "trigger": float("nan"),
+                                                         "head": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0]})),
+         "quaternion", "head (2nd in the table) has a bad quaternion, trigger (7th) is NaN: the first field in "
+                       "table order wins, whatever the order on the wire", None),
+        ("bad_nil_required", _pack(_env("HeadsetPacket", {**hp, "wrist": None})), "field",
+         "nil for a required field", None),
+        ("bad_auth_before_parsing", b"\xc1" * 40 + TAG_PREFIX + bytes(32), "auth",
+         "not MessagePack at all, with a wrong tag: with a key, the tag is checked before anything is parsed",
+         TEST_KEY),
+        ("bad_jpeg_dht_is_not_sof", _pack(_env("HeadsetPacket", {**hp, "head_image": {
+            "fmt": "jpeg", "w": 32, "h": 24, "data": _fake_sof_jpeg()}})), "image",
+         "a JPEG whose only C0..CF segments are DHT (C4), JPG (C8) and DAC (CC) holding 32x24 where a frame "
+         "header would: they are not frame headers, so it has none", None),
         ("bad_deep_nesting", deep_env, "invalid",
          "2000 nested arrays (msgpack's stack limit)", None),
         ("bad_ext_type", _pack(_env("Heartbeat", {"role": msgpack.ExtType(5, b"abc")})), "field",

@@ -23,17 +23,9 @@ from egoguide.hw.rotary.can_encoder import CanLayout
 from egoguide.hw.rotary.i2c_emulator import EmulatedAS5600, emulated_i2c_bus, remove_emulated_i2c_bus
 from egoguide.hw.rotary.serial_emulator import SerialEncoderEmulator, SerialFaults
 from egoguide.hw.rotary.serial_mcu import FrameParser, checksum, format_frame
+from egoguide.hw.testing import wait_until
 
 _ids = itertools.count()
-
-
-def wait_until(pred, timeout=3.0, step=0.01):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return pred()
 
 
 class I2CRig:
@@ -139,11 +131,17 @@ class TestRotaryContract:
             raws = [v % 4096 for _, v in snap]
             assert min(raws) < 100 and max(raws) > 3990  # readings on both sides of the wrap
             # between any two consecutive readings the interpolated width stays between theirs
+            checked = 0
             for (t0, _), (t1, _) in list(zip(snap, snap[1:], strict=False))[-100:]:
                 g0, gm, g1 = sm.width_at(t0), sm.width_at((t0 + t1) // 2), sm.width_at(t1)
+                if t1 - t0 > sm.max_gap_ns:  # a starved sampler thread: no width across the gap, by design
+                    assert gm is None
+                    continue
+                checked += 1
                 lo, hi = sorted([g0.width_m, g1.width_m])
                 assert lo - 1e-9 <= gm.width_m <= hi + 1e-9
                 assert 0.0 <= gm.width_m <= 0.1 + 1e-6
+            assert checked >= 10
             # and it tracks the ideal motion (noise-free): width = 0.1 * phase
             t, _ = snap[-20]
             assert sm.width_at(t).age_ns == 0

@@ -389,8 +389,11 @@ def test_hmac_good_bad_missing_wrong_key_and_no_key_configured():
     assert data[-38:-32] == TAG_PREFIX  # "tag" is the last entry
     assert data[-32:] == hmac.new(KEY, data[:-32], hashlib.sha256).digest()
     assert decode_envelope(data, key=KEY).authenticated
-    text_key = "a passphrase of some length"
-    assert decode_envelope(encode(m, text_key), key=text_key.encode()).authenticated  # str keys are UTF-8
+    # a str key is the key in hex (as a key file holds it), bytes the raw key (SPEC.md §3.2)
+    assert decode_envelope(encode(m, KEY.hex()), key=KEY).authenticated
+    assert decode_envelope(encode(m, KEY), key=KEY.hex().upper() + "\n").authenticated
+    with pytest.raises(ValueError, match="hex"):
+        encode(m, "a passphrase of some length")
     for i in range(len(data)):
         bad = bytearray(data)
         bad[i] ^= 0x40

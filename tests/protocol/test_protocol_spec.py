@@ -58,7 +58,7 @@ def test_every_message_has_a_table_that_matches_its_fields(cls):
 
 
 def test_the_limits_table_gives_the_defaults():
-    units = {"MiB": 1024 * 1024, "chars": 1, "items": 1, "entries": 1, "px": 1, "": 1}
+    units = {"MiB": 1024 * 1024, "bytes": 1, "items": 1, "entries": 1, "px": 1, "": 1}
     rows = {r[0].strip("`"): r[1] for t in _tables() for r in t if r and r[0].startswith("`max_") or
             r and r[0] == "`quaternion_tolerance`"}
     for name in ("max_message_bytes", "max_string", "max_sender_id", "max_list", "max_map", "max_array_bytes",
@@ -96,3 +96,50 @@ def test_the_worked_example_is_the_vector():
     assert got == data
     auth = (resources.files("egoguide.protocol") / "vectors" / "headset_packet_auth.bin").read_bytes()
     assert auth[-32:].hex()[:32] in SPEC.replace(" ", "")
+
+
+def _section(title: str) -> str:
+    return SPEC.split(title, 1)[1].split("\n## ", 1)[0]
+
+
+def test_the_websocket_section_gives_the_codes_constants():
+    import inspect
+
+    from egoguide.edge import pairing, webconfig, weblink, webserver
+
+    ws = _section("## 13. The WebSocket link")
+    assert f"default **{webconfig.WEB_PORT}**" in ws
+    for path in ("`GET /`", "`GET /healthz`", "`GET /ws`"):
+        assert path in ws
+    assert '"/healthz"' in inspect.getsource(webserver) and '"/ws"' in inspect.getsource(webserver)
+    assert f"within **{webserver.HELLO_TIMEOUT_S:g} s**" in ws
+    assert f"at most **{webserver.MAX_HELLO}\nbytes**" in ws or f"at most **{webserver.MAX_HELLO} bytes**" in ws
+    assert f"at most {webserver.MAX_CONNECTIONS} sockets" in ws
+    assert webserver.FORGET.replace(" ", "") in ws.replace(" ", "")
+    for name in ("BAD_HELLO", "NOT_PAIRED", "WRONG_CODE", "TOO_MANY", "REPLACED"):
+        assert f"**{getattr(pairing, name)}**" in ws, name
+    assert f"with {weblink.POLICY_VIOLATION}" in ws and "with 1009" in ws
+    assert f"{inspect.signature(weblink.WebSocketTransport).parameters['max_bad_streak'].default} in a row" in ws
+    cfg = pairing.PairingConfig()
+    assert f"{cfg.code_digits}-digit code" in ws and f"every {cfg.code_ttl_s:g} s" in ws
+    assert f"({cfg.max_failures} from one address in {cfg.failure_window_s:g} s lock it out for " \
+           f"{cfg.lockout_s:g} s; {cfg.max_failures_total} from everyone" in ws
+    assert f"last {cfg.session_ttl_s / 86400:g} days" in ws and f"{cfg.max_sessions} at most" in ws
+    key, token = bytes(range(32)), "t0ken"
+    import hashlib
+    import hmac
+    label = ws.split("HMAC-SHA256(edge key, \"", 1)[1].split("\"", 1)[0]
+    th = hashlib.sha256(token.encode()).hexdigest()
+    assert pairing.session_key(key, th) == hmac.new(key, label.encode() + bytes.fromhex(th), hashlib.sha256).digest()
+    welcome = inspect.getsource(webserver.HeadsetWebServer._session) if hasattr(webserver, "HeadsetWebServer") else \
+        inspect.getsource(webserver)
+    for k in ("welcome", "token", "sender", "session", "key", "config", "limits"):
+        assert f'"{k}"' in welcome and f'"{k}"' in ws, k
+
+
+def test_the_precedence_section_names_only_existing_vectors():
+    names = set(re.findall(r"`(bad_[a-z0-9_]+)`", _section("### 10.1 Which code wins")))
+    have = {p.stem for p in (resources.files("egoguide.protocol") / "vectors").iterdir() if p.suffix == ".json"}
+    assert names and names <= have, names - have
+    for n in re.findall(r"`((?:headset_packet|task_list|device_status|edge_frame)_[a-z0-9_]+)`", SPEC):
+        assert n in have or n.endswith("_"), n

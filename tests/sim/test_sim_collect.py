@@ -121,6 +121,12 @@ def test_cli(tmp_path):
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
     assert summary["episodes"] == 2 and summary["accepted"] == 2 and summary["frames"] > 100
+    # The summary says what was stored: the catalog's frames; what was made but not stored is apart.
+    from egoguide.workstation.store import Store
+
+    with Store(tmp_path / "d", readonly=True) as st:
+        assert summary["frames"] == sum(row.frames for row in st.catalog.episodes())
+    assert summary["frames_streamed"] == summary["frames"] + summary["frames_not_recording"] + summary["frames_dropped"]
     r = subprocess.run([*EGOGUIDE, "dataset", "stats", "--store", str(tmp_path / "d")], capture_output=True,
                        text=True, timeout=60, env=env)
     assert r.returncode == 0 and "pick_cube" in r.stdout

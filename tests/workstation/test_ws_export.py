@@ -87,6 +87,14 @@ def test_export_matches_the_source_frame_by_frame(store, tmp_path):
     eps = pq.read_table(out / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
     assert [e["length"] for e in eps] == [30, 24, 22] and [e["egoguide/episode_id"] for e in eps] == [r.id for r in rows]
     assert eps[2]["egoguide/partial"] is True
+    assert all(e["egoguide/tool_calibration_sha256"] == "" for e in eps)  # recorded without handeye.json
+    # Every observation.* / action* key is what LeRobot's dataset_to_policy_features feeds a policy:
+    # the bookkeeping columns stay out of that namespace.
+    info = json.loads((out / "meta" / "info.json").read_text())
+    inputs = {k for k in info["features"] if k.startswith(("observation", "action"))}
+    assert inputs == {"observation.state", "observation.head_pose", "action", "observation.images.wrist",
+                      "observation.images.head"}
+    assert {"egoguide.missing", "egoguide.capture_t_ns"} <= set(info["features"])
 
     videos = {k: _decode_all(out / f"videos/{k}/chunk-000/file-000.mp4")
               for k in ("observation.images.wrist", "observation.images.head")}
@@ -101,12 +109,12 @@ def test_export_matches_the_source_frame_by_frame(store, tmp_path):
                 assert d["index"][g] == g and d["episode_index"][g] == e["episode_index"]
                 assert d["frame_index"][g] == i and d["timestamp"][g] == pytest.approx(i / 20)
                 assert d["task_index"][g] == task_index[row.task]
-                assert d["observation.capture_t_ns"][g] == ep.t_ns[i] and d["observation.missing"][g] == ep.missing[i]
+                assert d["egoguide.capture_t_ns"][g] == ep.t_ns[i] and d["egoguide.missing"][g] == ep.missing[i]
                 if np.isfinite(ep.wrist_pose[i]).all():
                     np.testing.assert_allclose(d["observation.state"][g][:7], ep.wrist_pose[i], rtol=1e-6, atol=1e-7)
                 else:  # held from the previous frame, and flagged
                     assert d["observation.state"][g][:7] == d["observation.state"][g - 1][:7]
-                    assert d["observation.missing"][g] & Missing.WRIST_POSE
+                    assert d["egoguide.missing"][g] & Missing.WRIST_POSE
                 assert d["observation.state"][g][7] == pytest.approx(ep.gripper_width[i], abs=1e-7)
                 nxt = min(i + 1, len(ep) - 1)
                 assert d["action"][g] == d["observation.state"][e["dataset_from_index"] + nxt]

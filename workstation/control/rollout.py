@@ -6,8 +6,10 @@ egocentric camera's calibrated pose), the gripper width, all stamped with the ob
 bridge clock. What only a rollout has goes into the episode's metadata under ``"rollout"``:
 
 - ``policy``: name, kind, checkpoint; ``config``: the runner settings; ``result``: how it ended;
-- ``ticks``: per frame, ``[t_ns, alpha, inferred, seq, n_targets, dropped, stale]`` (``alpha`` None for a
-  policy without a gate, ``seq`` 0 when nothing was sent, ``stale`` the refusal reason or "");
+- ``ticks``: per frame, ``[t_ns, alpha, inferred, seq, n_targets, dropped, stale, clock_offset_ns]``
+  (``alpha`` None for a policy without a gate, ``seq`` 0 when nothing was sent, ``stale`` the refusal
+  reason or "", ``clock_offset_ns`` the runner's estimate of bridge − local clock that converted the
+  frame times, None without clock sync; rollouts from before it have seven fields);
 - ``commands``: per sent command, ``[seq, sent_t_ns, [[dt_ms, x, y, z, qx, qy, qz, qw, g], ...]]`` with
   each target's due time relative to the send time.
 
@@ -27,7 +29,7 @@ from egoguide.common.geometry import matrix_to_pose
 from egoguide.hw.camera.jpeg import JpegEncoder
 from egoguide.protocol.messages import EdgeFrame, Missing, RobotCommand
 
-TICK_FIELDS = ("t_ns", "alpha", "inferred", "seq", "n_targets", "dropped", "stale")
+TICK_FIELDS = ("t_ns", "alpha", "inferred", "seq", "n_targets", "dropped", "stale", "clock_offset_ns")
 
 
 class RolloutRecorder:
@@ -87,7 +89,8 @@ class RolloutRecorder:
         a = tick.get("alpha")
         self._ticks.append([int(t_ns), None if a is None else round(float(a), 5), bool(tick.get("inferred")),
                             int(tick.get("seq", 0)), int(tick.get("n_targets", 0)), int(tick.get("dropped", 0)),
-                            str(tick.get("stale", ""))])
+                            str(tick.get("stale", "")),
+                            None if tick.get("clock_offset_ns") is None else int(tick["clock_offset_ns"])])
 
     def command(self, cmd: RobotCommand, sent_ns: int) -> None:
         if self._w is None:

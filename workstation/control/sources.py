@@ -25,7 +25,7 @@ from egoguide.protocol.messages import RobotState
 
 @dataclass(frozen=True)
 class Frame:
-    t_ns: int  # capture time, bridge/monotonic clock
+    t_ns: int  # capture time, on the runner's clock (the bridge's)
     rgb: np.ndarray  # H×W×3 uint8 RGB
 
 
@@ -83,21 +83,30 @@ class StateTracker:
 class StreamFeed:
     """A camera device in a capture thread; ``latest`` is the newest frame (RGB), kept until replaced."""
 
-    def __init__(self, url: str, name: str, stale_s: float = 1.0) -> None:
+    def __init__(self, url: str, name: str, stale_s: float = 1.0, clock: Any = None) -> None:
+        """``clock``: the runner's clock; frame times on this host's monotonic clock are converted to
+        it (``clock.from_local``: the bridge's clock when the runner is elsewhere). A camera whose
+        ``clock_domain`` is ``"bridge"`` (``sim://``: stamped by the world the bridge drives) is
+        already on the bridge's clock."""
         from egoguide.hw.camera import open_camera
         from egoguide.hw.camera.stream import CameraStream
 
         self.name = name
         self.url = url
-        self.stream = CameraStream(open_camera(url), name=name, stale_s=stale_s).start()
+        cam = open_camera(url)
+        self.clock_domain = str(getattr(cam, "clock_domain", "local"))
+        from_local = getattr(clock, "from_local", None)
+        self._convert: Callable[[int], int] | None = from_local if self.clock_domain == "local" else None
+        self.stream = CameraStream(cam, name=name, stale_s=stale_s).start()
         self._last: Frame | None = None
         self._lock = threading.Lock()
 
     def latest(self) -> Frame | None:
         f = self.stream.get(0.0)
         if f is not None:
+            t = int(f.t_ns) if self._convert is None else int(self._convert(int(f.t_ns)))
             with self._lock:
-                self._last = Frame(int(f.t_ns), np.ascontiguousarray(f.image[..., ::-1]))
+                self._last = Frame(t, np.ascontiguousarray(f.image[..., ::-1]))
         return self._last
 
     def close(self) -> None:

@@ -6,6 +6,10 @@ found by their feature *names* (``wrist.x … wrist.qw``, ``gripper.width_m``, `
 dataset with the same names under other keys reads too. Frames are decoded by seeking to the frame's
 time (exports use a GOP of 2, so a seek decodes at most a couple of frames); each process keeps a few
 containers open.
+
+Fragments (``egoguide/fragment`` in an episode's metadata: the recorder did not see that episode
+start, see ``sources/store.py``) are left out unless ``?fragments=1``; taken in, they are flagged
+``partial``.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import json
 import os
 from collections import OrderedDict
 from pathlib import Path
+from typing import Any
 from urllib.parse import parse_qsl
 
 import numpy as np
@@ -36,9 +41,10 @@ class LeRobotSource:
     def __init__(self, root: str | Path, query: str = "", max_open: int = 4):
         self.root = Path(root)
         opts = dict(parse_qsl(query))
-        unknown = set(opts) - {"task"}
+        unknown = set(opts) - {"task", "fragments"}
         if unknown:
-            raise ValueError(f"unknown LeRobot option(s) {sorted(unknown)} (task)")
+            raise ValueError(f"unknown LeRobot option(s) {sorted(unknown)} (task, fragments)")
+        self.fragments = opts.get("fragments", "0").lower() in ("1", "true", "yes")
         info = json.loads((self.root / "meta" / "info.json").read_text())
         version = info.get("codebase_version")
         if version != "v3.0":
@@ -50,8 +56,10 @@ class LeRobotSource:
         self.state_key, self.wrist_cols = _find(feats, [f"wrist.{a}" for a in POSE])
         self.width_key, (self.width_col,) = _find(feats, ["gripper.width_m"])
         self.head_key, self.head_cols = _find(feats, [f"head.{a}" for a in POSE])
-        self.missing_key = "observation.missing" if "observation.missing" in feats else None
-        self.t_key = "observation.capture_t_ns" if "observation.capture_t_ns" in feats else None
+        # egoguide.* since the export keeps them out of the policy's observation.* inputs; the old
+        # names are read too (exports made before).
+        self.missing_key = next((k for k in ("egoguide.missing", "observation.missing") if k in feats), None)
+        self.t_key = next((k for k in ("egoguide.capture_t_ns", "observation.capture_t_ns") if k in feats), None)
         for view, key in VIEW_KEYS.items():
             if key not in feats:
                 raise ValueError(f"{self.root}: no {key} feature (the {view} camera)")
@@ -65,6 +73,8 @@ class LeRobotSource:
         eps.sort(key=lambda e: e["episode_index"])
         if opts.get("task"):
             eps = [e for e in eps if opts["task"] in e["tasks"]]
+        if not self.fragments:
+            eps = [e for e in eps if not e.get("egoguide/fragment")]
         self._eps = {self._id(e): e for e in eps}
         cols = sorted({"index", "episode_index", "frame_index", self.state_key, self.width_key, self.head_key}
                       | ({self.missing_key} if self.missing_key else set()) | ({self.t_key} if self.t_key else set()))
@@ -84,7 +94,7 @@ class LeRobotSource:
         self._t = (np.asarray(data.column(self.t_key).to_pylist(), dtype=np.int64).reshape(-1)
                    if self.t_key else None)
         self._pid = -1
-        self._containers: OrderedDict[str, object] = OrderedDict()
+        self._containers: OrderedDict[str, Any] = OrderedDict()  # av containers (av is imported on use)
         self.max_open = max_open
 
     def __getstate__(self) -> dict:
@@ -99,7 +109,7 @@ class LeRobotSource:
     # --- EpisodeSource -----------------------------------------------------------------------------
     def episodes(self) -> list[EpisodeInfo]:
         return [EpisodeInfo(id=i, task=(e["tasks"] or [""])[0], length=int(e["length"]), fps=self.fps,
-                            partial=bool(e.get("egoguide/partial", False)),
+                            partial=bool(e.get("egoguide/partial", False)) or bool(e.get("egoguide/fragment")),
                             meta={"episode_index": int(e["episode_index"])}) for i, e in self._eps.items()]
 
     def _rows(self, episode_id: str) -> slice:
@@ -127,7 +137,7 @@ class LeRobotSource:
             self._containers[key] = c
             while len(self._containers) > self.max_open:
                 _, old = self._containers.popitem(last=False)
-                old.close()  # type: ignore[attr-defined]
+                old.close()
         else:
             self._containers.move_to_end(key)
         return c
@@ -139,11 +149,11 @@ class LeRobotSource:
                                                   file_index=int(e[f"videos/{key}/file_index"]))
         t = float(e[f"videos/{key}/from_timestamp"]) + int(index) / self.fps
         c = self._container(path)
-        st = c.streams.video[0]  # type: ignore[attr-defined]
-        c.seek(int(max(t - 0.5 / self.fps, 0.0) / st.time_base), stream=st, backward=True,  # type: ignore[attr-defined]
+        st = c.streams.video[0]
+        c.seek(int(max(t - 0.5 / self.fps, 0.0) / st.time_base), stream=st, backward=True,
                any_frame=False)
         tol = 0.5 / self.fps
-        for fr in c.decode(st):  # type: ignore[attr-defined]
+        for fr in c.decode(st):
             if fr.time is not None and fr.time >= t - tol:
                 if fr.time > t + tol:
                     break
