@@ -14,6 +14,15 @@ Usable without any socket — feed it frames directly::
 
 Stopping an episode returns at once: finalising (index + fsync + rename), filtering and the hooks
 run on one background thread (``background=False`` runs them inline, for deterministic tools).
+
+Fragments: an episode counts as started by the person (``start = "pressed"``) only when the recorder
+saw a not-recording frame from that rig before its first recording one. Otherwise it came in on a
+recording already under way (``start = "joined"``): the daemon restarted, the edge came back after
+the silence timeout or restarted, or a recording cut at ``max_episode_s`` went on. Such an episode
+is kept and filtered like any other but marked (catalog ``start``, ``EpisodeRow.fragment``, the
+``started`` event's detail, ``dataset list``/``stats``/export); the policy sources leave fragments
+out unless asked for them. The one exception is a rig's very first frame being the edge's first
+(index 0): nothing came before it that anyone could have missed.
 """
 
 from __future__ import annotations
@@ -27,7 +36,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
-from egoguide.protocol import EdgeFrame, RecorderEvent
+from egoguide.protocol import EdgeFrame, Missing, RecorderEvent
 from egoguide.workstation.consumers import FrameConsumer
 from egoguide.workstation.filters import Decision, FilterConfig, LiveMetrics, MetricsWorker, evaluate
 from egoguide.workstation.store import Episode, EpisodeRow, EpisodeWriter, Store, StoreFullError
@@ -36,7 +45,7 @@ log = logging.getLogger(__name__)
 
 EventFn = Callable[[str, RecorderEvent], None]
 AcceptedFn = Callable[[Episode], None]
-INTERRUPTED = ("interrupted", "disk_full", "shutdown", "edge_restart", "max_length", "end_of_log")
+INTERRUPTED = ("interrupted", "disk_full", "shutdown", "edge_restart", "max_length", "end_of_log", "headset_silent")
 
 
 @dataclass
@@ -77,6 +86,8 @@ class RigState:
     start_recv_ns: int = 0
     seen: set[tuple[int, int]] = field(default_factory=set)
     refused: bool = False  # a start was refused (disk full) and is not retried until recording goes off
+    armed: bool = False  # a not-recording frame was seen since the last start: the next start is seen
+    last_end: str = ""  # why the last episode ended (says why a start was not seen)
     frames_total: int = 0
     duplicates: int = 0
     reordered: int = 0
@@ -97,6 +108,7 @@ class RecorderStats:
     reordered: int = 0
     stale: int = 0
     refused_starts: int = 0
+    fragments: int = 0  # episodes started on a recording already under way (start not seen)
     unknown_rig_dropped: int = 0  # frames from senders beyond max_rigs
     errors: int = 0
 
@@ -105,8 +117,11 @@ class Recorder:
     def __init__(self, store: Store, config: RecorderConfig | None = None, filters: FilterConfig | None = None,
                  *, on_event: EventFn | None = None, on_episode_accepted: Iterable[AcceptedFn] = (),
                  consumers: Iterable[FrameConsumer] = (), background: bool = True,
-                 clock_ns: Callable[[], int] = time.monotonic_ns, wall: Callable[[], float] = time.time) -> None:
+                 clock_ns: Callable[[], int] = time.monotonic_ns, wall: Callable[[], float] = time.time,
+                 episode_meta: Callable[[str], dict[str, Any]] | None = None) -> None:
         self.store = store
+        # fn(rig) -> more metadata for each episode of that rig (the tool-point calibration in force)
+        self.episode_meta = episode_meta
         self.config = config or RecorderConfig()
         self.filters = filters or FilterConfig()
         self.on_event = on_event
@@ -132,8 +147,6 @@ class Recorder:
         except Exception as e:  # a catalog on a full disk must not stop the recorder from starting
             log.warning("could not record the session in the catalog: %s", e)
 
-    def add_episode_accepted_hook(self, fn: AcceptedFn) -> None:
-        self.accepted_hooks.append(fn)
 
     # -- state ----------------------------------------------------------------------------------
     def state(self, rig: str) -> tuple[str, str]:
@@ -186,8 +199,21 @@ class Recorder:
             if epoch is not None:
                 st.epoch = epoch
             st.last_recv_ns = now
+            first_frame = st.frames_total == 0 and not st.armed and st.last_end == ""
             if not frame.recording:
+                if frame.missing & Missing.HEADSET_UNSYNCED:
+                    # No headset sample (the edge's hold of the last state ran out): the recording state is
+                    # unknown, not released. An episode under way ends as interrupted, and what resumes when
+                    # the headset is back is a fragment: until the headset says "not recording" again, no
+                    # such frame arms the next start. (Before any recording, a rig whose headset is not
+                    # heard yet arms as before: a fresh session starts with the button up.)
+                    if st.state == "recording":
+                        self._end(st, "headset_silent", wall_s,
+                                  "the headset went silent while recording (no recording state from it)")
+                    if st.last_end == "headset_silent":
+                        return
                 st.refused = False
+                st.armed = True
                 if st.state == "recording":
                     self._end(st, "stopped", wall_s, "")
                 return
@@ -198,12 +224,26 @@ class Recorder:
                     st.stale += 1  # a late frame of the episode that just ended: not a new episode
                     self.stats.stale += 1
                     return
-                if not self._start(st, frame, now, wall_s):
+                if not self._start(st, frame, now, wall_s, first_frame):
                     return
             self._append(st, frame, now, wall_s)
 
-    def _start(self, st: RigState, frame: EdgeFrame, now: int, wall_s: float) -> bool:
+    @staticmethod
+    def _start_kind(st: RigState, frame: EdgeFrame, first_frame: bool) -> tuple[str, str]:
+        """("pressed" | "joined", why) for an episode about to start on ``frame``."""
+        if st.armed or (first_frame and int(frame.index) == 0):
+            return "pressed", ""
+        why = {"interrupted": "the edge was silent and came back still recording",
+               "edge_restart": "the edge restarted during the recording",
+               "headset_silent": "the headset was silent and came back still recording",
+               "max_length": "it goes on from a recording cut at max_episode_s"}.get(
+            st.last_end, "the workstation came in on a recording already under way (it restarted, or "
+                         "the edge was new to it)")
+        return "joined", f"start not seen: {why}"
+
+    def _start(self, st: RigState, frame: EdgeFrame, now: int, wall_s: float, first_frame: bool = False) -> bool:
         info = self.config.rigs.get(st.rig, RigInfo())
+        start, start_detail = self._start_kind(st, frame, first_frame)
         guided = self.config.guided
         if guided is None:
             guided = any(_safe_call(c.guided, st.rig, default=False) for c in self.consumers)
@@ -212,8 +252,12 @@ class Recorder:
             "id": eid, "rig": st.rig, "task": frame.task, "session": self.session,
             "scene": info.scene or self.config.scene, "operator": info.operator or self.config.operator,
             "partial": bool(frame.partial), "guided": bool(guided), "started_at": wall_s,
-            "first_index": int(frame.index), "epoch": st.epoch,
+            "first_index": int(frame.index), "epoch": st.epoch, "start": start,
         }
+        if start_detail:
+            meta["start_detail"] = start_detail
+        if self.episode_meta is not None:
+            meta.update(_safe_call(self.episode_meta, st.rig, default=None) or {})
         try:
             w = self.store.open_episode(meta)
         except StoreFullError as e:
@@ -224,13 +268,19 @@ class Recorder:
                        detail=f"disk full: not recording ({self.store.status.free_bytes / 1e6:.0f} MB free)")
             return False
         st.state, st.writer, st.episode_id = "recording", w, eid
+        st.armed = False
         st.task, st.partial, st.start_recv_ns = frame.task, bool(frame.partial), now
         st.seen, st.first_t_ns, st.last_t_ns = set(), None, None
         st.live = LiveMetrics(self.filters.image_reduce) if self._metrics is not None else None
         self.stats.episodes_started += 1
-        log.info("rig %s: recording episode %s (task %r%s)", st.rig, eid, frame.task,
-                 ", partial" if frame.partial else "")
-        self._emit(st.rig, "started", eid, task=frame.task, partial=bool(frame.partial))
+        if start == "joined":
+            self.stats.fragments += 1
+            log.warning("rig %s: recording episode %s as a fragment (%s)", st.rig, eid, start_detail)
+        else:
+            log.info("rig %s: recording episode %s (task %r%s)", st.rig, eid, frame.task,
+                     ", partial" if frame.partial else "")
+        self._emit(st.rig, "started", eid, task=frame.task, partial=bool(frame.partial),
+                   detail=f"fragment: {start_detail}" if start_detail else "")
         for c in self.consumers:
             _safe_call(c.episode_started, st.rig, eid, meta)
         return True
@@ -305,6 +355,7 @@ class Recorder:
             dur = span * frames / (frames - 1)  # N frames cover N periods, as the catalog counts it
         st.state, st.writer, st.episode_id, st.last_episode = "stopped", None, "", eid
         st.ended_t_ns = st.last_t_ns
+        st.last_end = reason
         interrupted = reason in INTERRUPTED
         if interrupted:
             self.stats.interrupted += 1
@@ -381,9 +432,12 @@ class Recorder:
         else:
             self.stats.rejected += 1
             log.info("episode %s rejected: %s", row.id, "; ".join(f"{r.code}: {r.detail}" for r in dec.reasons))
+        reasons = [f"{r.code}: {r.detail}"[:200] for r in dec.reasons][:32]
+        if fresh.fragment:  # the person is told it does not count as a whole demonstration
+            reasons.insert(0, "fragment: the start of this demonstration was not recorded; "
+                              "not used for training by default")
         self._emit(row.rig, "accepted" if dec.accepted else "rejected", row.id, task=row.task,
-                   partial=row.partial, frames=row.frames, duration_s=row.duration_s,
-                   reasons=[f"{r.code}: {r.detail}"[:200] for r in dec.reasons][:32])
+                   partial=row.partial, frames=row.frames, duration_s=row.duration_s, reasons=reasons[:32])
         if mem is not None:
             mem.row = fresh
             for fn in [*self.accepted_hooks, *(c.episode_accepted for c in self.consumers)]:

@@ -11,9 +11,9 @@ import urllib.error
 import urllib.request
 
 import pytest
-from ws_support import EdgeSender, daemon_thread, free_udp_port, wait_until, ws_config
+from ws_support import EdgeSender, daemon_thread, ws_config
 
-from egoguide.hw.testing import Scene, SceneConfig
+from egoguide.hw.testing import Scene, SceneConfig, free_udp_port, wait_until
 from egoguide.protocol import DeviceInfo, DeviceStatus, Guidance
 from egoguide.workstation.config import from_dict
 from egoguide.workstation.dashboard import DashboardConfig
@@ -81,7 +81,7 @@ def test_dashboard_serves_live_state_images_episodes_and_stats(tmp_path):
         assert status == 200 and png.startswith(b"\x89PNG")
         # The live stream pushes snapshots.
         with socket.create_connection(("127.0.0.1", dash.server.port), timeout=5) as c:
-            c.sendall(b"GET /api/events HTTP/1.1\r\nHost: x\r\n\r\n")
+            c.sendall(b"GET /api/events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
             buf = b""
             end = time.monotonic() + 5
             while buf.count(b"\ndata: ") < 2 and time.monotonic() < end:
@@ -129,7 +129,8 @@ def _asgi(app, path: str, client: str, server: str = "192.168.1.2", headers: lis
           query: str = "") -> tuple[int, dict[bytes, bytes], bytes]:
     scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "GET", "scheme": "http",
              "path": path, "raw_path": path.encode(), "root_path": "", "query_string": query.encode(),
-             "headers": [(b"host", b"x")] + (headers or []), "client": (client, 50000), "server": (server, 8090)}
+             "headers": [(b"host", server.encode())] + (headers or []), "client": (client, 50000),
+             "server": (server, 8090)}
     out: dict = {"status": 0, "headers": {}, "body": b""}
     calls = {"n": 0}
 

@@ -22,7 +22,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from egoguide.workstation.dashboard.auth import COOKIE, Access, is_loopback, load_or_make_token
+from egoguide.workstation.dashboard.auth import COOKIE, Access, HostCheck, is_loopback, load_or_make_token
 
 log = logging.getLogger(__name__)
 
@@ -62,11 +62,23 @@ def dumps(o: Any) -> str:
 
 
 class AuthMiddleware:
-    """Pure ASGI: refuses what ``Access`` refuses, sets the cookie, adds security headers."""
+    """Pure ASGI: refuses what ``HostCheck`` (wrong Host: 421, foreign Origin: 403, too many
+    headers: 431) and then ``Access`` (no token: 401) refuse, sets the cookie, adds security headers."""
 
-    def __init__(self, app: Any, access: Access) -> None:
+    stopping: threading.Event  # make_app's: set when the server stops (ends the event streams)
+    server_state: dict[str, int]  # make_app's: {"clients": open event streams}
+
+    def __init__(self, app: Any, access: Access, hosts: HostCheck | None = None) -> None:
         self.app = app
         self.access = access
+        self.hosts = hosts
+        self.misdirected = 0  # requests refused by the Host / Origin / header checks
+
+    async def _refuse(self, send: Any, status: int, body: bytes, ctype: bytes) -> None:
+        await send({"type": "http.response.start", "status": status,
+                    "headers": [(b"content-type", ctype), (b"content-length", str(len(body)).encode()),
+                                (b"cache-control", b"no-store"), *SECURITY_HEADERS]})
+        await send({"type": "http.response.body", "body": body})
 
     async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
         if scope["type"] != "http":
@@ -75,14 +87,17 @@ class AuthMiddleware:
                 return
             await self.app(scope, receive, send)
             return
+        if self.hosts is not None:
+            status, why = self.hosts.check(scope)
+            if status:
+                self.misdirected += 1
+                if self.misdirected in (1, 10, 100) or self.misdirected % 1000 == 0:
+                    log.warning("dashboard: refused a request (%d so far): %s", self.misdirected, why)
+                await self._refuse(send, status, (why + "\n").encode(), b"text/plain; charset=utf-8")
+                return
         ok, set_cookie = self.access.check(scope)
         if not ok:
-            body = DENIED.encode()
-            await send({"type": "http.response.start", "status": 401,
-                        "headers": [(b"content-type", b"text/html; charset=utf-8"),
-                                    (b"content-length", str(len(body)).encode()), (b"cache-control", b"no-store"),
-                                    *SECURITY_HEADERS]})
-            await send({"type": "http.response.body", "body": body})
+            await self._refuse(send, 401, DENIED.encode(), b"text/html; charset=utf-8")
             return
 
         async def send_wrapped(message: dict) -> None:
@@ -97,7 +112,7 @@ class AuthMiddleware:
         await self.app(scope, receive, send_wrapped)
 
 
-def make_app(service: Any, access: Access) -> Any:
+def make_app(service: Any, access: Access, hosts: HostCheck | None = None) -> Any:
     from starlette.applications import Starlette
     from starlette.concurrency import run_in_threadpool
     from starlette.requests import Request
@@ -170,9 +185,9 @@ def make_app(service: Any, access: Access) -> Any:
         Route("/api/stats.png", stats_png), Route("/healthz", health),
         Mount("/static", app=StaticFiles(directory=str(STATIC)), name="static"),
     ])
-    wrapped = AuthMiddleware(app, access)
-    wrapped.stopping = service_stopping  # type: ignore[attr-defined]
-    wrapped.server_state = server_state  # type: ignore[attr-defined]
+    wrapped = AuthMiddleware(app, access, hosts)
+    wrapped.stopping = service_stopping
+    wrapped.server_state = server_state
     return wrapped
 
 
@@ -196,7 +211,8 @@ class DashboardServer:
                             e.strerror or e)
                 token = ""
         self.access = Access(token, cfg.require_token_on_loopback)
-        self.app = make_app(service, self.access)
+        self.hosts = HostCheck(cfg.host, cfg.allowed_hosts)
+        self.app = make_app(service, self.access, self.hosts)
         self._server: Any = None
         self._thread: threading.Thread | None = None
         self.sock: socket.socket | None = None

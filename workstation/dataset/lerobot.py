@@ -20,12 +20,20 @@ them):
     observation.head_pose  [7]  head.x head.y head.z head.qx head.qy head.qz head.qw
     action                 [8]  the next frame's wrist pose and gripper width (absolute targets;
                                 the last frame repeats itself), names prefixed "target."
-    observation.missing    [1]  int64 protocol.Missing bit mask of the frame (filled-in values are flagged)
-    observation.capture_t_ns [1] int64 wrist-image capture time, edge clock
     observation.images.wrist / .head   video, [H, W, 3]
+    egoguide.missing       [1]  int64 protocol.Missing bit mask of the frame (filled-in values are flagged)
+    egoguide.capture_t_ns  [1]  int64 wrist-image capture time, edge clock
+
+The two ``egoguide.*`` columns are bookkeeping, not observations: LeRobot's
+``dataset_to_policy_features`` hands every key that starts with ``observation`` (or ``action``) to a
+policy as input, so they stay outside that namespace (exports before this named them
+``observation.missing`` / ``observation.capture_t_ns``; ``policy/sources/lerobot.py`` reads both).
+The wrist pose is the gripper's tool point when the store's episodes were recorded with a hand-eye
+calibration (``egoguide/tool_calibration_sha256`` and ``_created`` per episode; "" = the Quest
+controller's pose, uncalibrated; the full transform in ``meta/egoguide.json``).
 
 Poses and widths missing in a frame are held from the nearest frame that has them, images likewise
-(the video needs a picture for every frame); ``observation.missing`` says which. Videos are encoded
+(the video needs a picture for every frame); ``egoguide.missing`` says which. Videos are encoded
 with PyAV: AV1 (libsvtav1, LeRobot's default: g=2, crf=30, preset 12, yuv420p) where PyAV has it,
 else H.264 (libx264); the codec used is written in each video feature's ``info``.
 """
@@ -41,7 +49,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from fractions import Fraction
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -57,6 +65,9 @@ CHUNK_FILE_PATTERN = "chunk-{chunk_index:03d}/file-{file_index:03d}"
 DATA_PATH = "data/" + CHUNK_FILE_PATTERN + ".parquet"
 VIDEO_PATH = "videos/{video_key}/" + CHUNK_FILE_PATTERN + ".mp4"
 EPISODES_PATH = "meta/episodes/" + CHUNK_FILE_PATTERN + ".parquet"
+# Bookkeeping columns, outside the observation.* / action* keys a LeRobot policy takes as input.
+MISSING_KEY = "egoguide.missing"
+CAPTURE_T_KEY = "egoguide.capture_t_ns"
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 QKEYS = tuple(f"q{int(q * 100):02d}" for q in QUANTILES)
 
@@ -81,6 +92,10 @@ class ExportConfig:
     data_files_size_in_mb: float = DEFAULT_DATA_FILE_SIZE_IN_MB
     video_files_size_in_mb: float = DEFAULT_VIDEO_FILE_SIZE_IN_MB
     default_task: str = "unspecified task"
+    # Fragments (the recorder did not see them start; EpisodeRow.fragment) are left out unless asked
+    # for: a LeRobot trainer knows nothing of our flags and would take them as whole demonstrations.
+    # Taken in, each carries egoguide/fragment and egoguide/start in its episode metadata.
+    include_fragments: bool = False
 
 
 @dataclass
@@ -92,6 +107,7 @@ class ExportResult:
     vcodec: str
     episode_ids: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    fragments_left_out: list[str] = field(default_factory=list)
 
 
 def pick_codec(name: str) -> str:
@@ -136,7 +152,7 @@ class _Video:
         self.preset = preset
         self.opts = {"g": str(cfg.g), "crf": str(cfg.crf), "preset": str(preset)}
         self.c = av.open(str(path), "w", options={"movflags": "faststart"})
-        self.s = self.c.add_stream(codec, rate=cfg.fps, options=self.opts)
+        self.s = cast("av.VideoStream", self.c.add_stream(codec, rate=cfg.fps, options=self.opts))  # a video codec
         self.s.width, self.s.height, self.s.pix_fmt = w, h, cfg.pix_fmt
         self.n = 0
 
@@ -199,10 +215,12 @@ class _VideoFiles:
                     ist = ic.streams.video[0]
                     if ost is None:
                         ost = oc.add_stream_from_template(ist, opaque=True)
+                    assert ist.time_base is not None  # a demuxed video stream has one
                     off = int(round(Fraction(frames, self.fps) / ist.time_base))
                     for pkt in ic.demux(ist):
                         if pkt.dts is None:  # the demuxer's end-of-stream marker
                             continue
+                        assert pkt.pts is not None  # our own encoder's parts: every packet has both
                         pkt.pts += off
                         pkt.dts += off
                         pkt.stream = ost
@@ -290,8 +308,8 @@ def _features(w: int, h: int) -> dict[str, dict[str, Any]]:
     feats["observation.state"] = {"dtype": "float32", "shape": [8], "names": STATE_NAMES}
     feats["observation.head_pose"] = {"dtype": "float32", "shape": [7], "names": HEAD_NAMES}
     feats["action"] = {"dtype": "float32", "shape": [8], "names": ACTION_NAMES}
-    feats["observation.missing"] = {"dtype": "int64", "shape": [1], "names": ["missing_mask"]}
-    feats["observation.capture_t_ns"] = {"dtype": "int64", "shape": [1], "names": ["edge_clock_ns"]}
+    feats[MISSING_KEY] = {"dtype": "int64", "shape": [1], "names": ["missing_mask"]}
+    feats[CAPTURE_T_KEY] = {"dtype": "int64", "shape": [1], "names": ["edge_clock_ns"]}
     for k, dt in (("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
                   ("index", "int64"), ("task_index", "int64")):
         feats[k] = {"dtype": dt, "shape": [1], "names": None}
@@ -358,6 +376,7 @@ def _video_info(path: Path, codec: str, cfg: ExportConfig, preset: Any) -> dict[
 
     with av.open(str(path)) as c:
         s = c.streams.video[0]
+        assert s.base_rate is not None  # the frame rate of a file that was just written
         info: dict[str, Any] = {
             "video.height": s.height, "video.width": s.width, "video.codec": s.codec.canonical_name,
             "video.pix_fmt": s.pix_fmt, "video.fps": int(s.base_rate), "video.channels": 3,
@@ -385,8 +404,11 @@ def export_lerobot(store: Store, out: str | Path, rows: Sequence[EpisodeRow] | N
         if not overwrite:
             raise FileExistsError(f"{out} exists and is not empty (use --overwrite)")
     rows = list(rows) if rows is not None else store.catalog.episodes(accepted=True)
+    left_out = [] if cfg.include_fragments else [r.id for r in rows if r.fragment]
+    rows = [r for r in rows if r.id not in set(left_out)]
     if not rows:
-        raise ValueError("no episodes to export")
+        raise ValueError("no episodes to export" + (f" ({len(left_out)} fragments left out: "
+                                                     "--include-fragments takes them)" if left_out else ""))
     os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole config at info level otherwise
     codec = pick_codec(cfg.vcodec)
     tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
@@ -477,6 +499,10 @@ def export_lerobot(store: Store, out: str | Path, rows: Sequence[EpisodeRow] | N
                 meta["egoguide/scene"] = row.scene
                 meta["egoguide/partial"] = bool(row.partial)
                 meta["egoguide/guided"] = bool(row.guided)
+                meta["egoguide/fragment"] = bool(row.fragment)
+                meta["egoguide/start"] = row.start
+                meta["egoguide/tool_calibration_sha256"] = str(row.tool_calibration.get("sha256", ""))
+                meta["egoguide/tool_calibration_created"] = str(row.tool_calibration.get("created", ""))
                 ep_rows.append(meta)
                 ids.append(row.id)
                 exported.append(row)
@@ -514,14 +540,16 @@ def export_lerobot(store: Store, out: str | Path, rows: Sequence[EpisodeRow] | N
         "episodes": [{"episode_index": r["episode_index"], "id": r["egoguide/episode_id"],
                       "status": row.status, "reasons": row.reasons, "task": row.task, "partial": row.partial,
                       "guided": row.guided, "session": row.session, "scene": row.scene, "operator": row.operator,
-                      "recovered": row.recovered, "interrupted": row.interrupted}
+                      "recovered": row.recovered, "interrupted": row.interrupted, "fragment": row.fragment,
+                      "start": row.start, "tool_calibration": row.tool_calibration}
                      for r, row in zip(ep_rows, exported, strict=True)],
+        "fragments_left_out": left_out,
     }
     (tmp / "meta" / "egoguide.json").write_text(json.dumps(prov, indent=2, default=str))
     if out.exists():
         shutil.rmtree(out)
     os.replace(tmp, out)
-    return ExportResult(out, len(ep_rows), total, tasks, codec, ids, time.monotonic() - t_start)
+    return ExportResult(out, len(ep_rows), total, tasks, codec, ids, time.monotonic() - t_start, left_out)
 
 
 def _episode_columns(ep: Episode, ei: int, start: int, tidx: int, fps: int
@@ -539,13 +567,13 @@ def _episode_columns(ep: Episode, ei: int, start: int, tidx: int, fps: int
     timestamp = (frame_index / fps).astype(np.float32)
     cols = {
         "observation.state": state.tolist(), "observation.head_pose": headp.tolist(), "action": action.tolist(),
-        "observation.missing": missing, "observation.capture_t_ns": t_ns, "timestamp": timestamp,
+        MISSING_KEY: missing, CAPTURE_T_KEY: t_ns, "timestamp": timestamp,
         "frame_index": frame_index, "episode_index": np.full(n, ei, np.int64),
         "index": np.arange(start, start + n, dtype=np.int64), "task_index": np.full(n, tidx, np.int64),
     }
     stats = {
         "observation.state": _stats(state), "observation.head_pose": _stats(headp), "action": _stats(action),
-        "observation.missing": _stats(missing[:, None]), "observation.capture_t_ns": _stats(t_ns[:, None]),
+        MISSING_KEY: _stats(missing[:, None]), CAPTURE_T_KEY: _stats(t_ns[:, None]),
         "timestamp": _stats(timestamp[:, None]), "frame_index": _stats(frame_index[:, None]),
         "episode_index": _stats(np.full((n, 1), ei)), "index": _stats(cols["index"][:, None]),
         "task_index": _stats(np.full((n, 1), tidx)),

@@ -4,6 +4,10 @@ episode-length distribution.
 Per group (task × guided by default; or session, scene, rig, partial): accepted episodes, their
 frames, frames per episode, duration per episode, rejected episodes and distinct scenes — plus
 partial demonstrations and episodes still waiting for a decision.
+
+Fragments (``EpisodeRow.fragment``: the recorder did not see the episode start) are not
+demonstrations: they are counted in their own column and left out of the accepted episodes, their
+frames and the lengths.
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from egoguide.workstation.store import EpisodeRow, Store
+from egoguide.workstation.store import EpisodeRow
 
 GROUP_KEYS = ("task", "guided", "session", "scene", "rig", "partial", "operator")
 
@@ -32,6 +36,7 @@ class GroupStats:
     partial: int = 0  # accepted partial demonstrations
     interrupted: int = 0
     recovered: int = 0
+    fragments: int = 0  # accepted or pending fragments, not counted as episodes
     lengths: list[int] = field(default_factory=list)  # frames of each accepted episode
 
 
@@ -47,7 +52,7 @@ def compute(rows: Sequence[EpisodeRow], by: Sequence[str] = ("task", "guided")) 
     out = []
     for key in sorted(groups, key=lambda k: tuple(str(x) for x in k)):
         rs = groups[key]
-        acc = [r for r in rs if r.status == "accepted"]
+        acc = [r for r in rs if r.status == "accepted" and not r.fragment]
         g = GroupStats(dict(zip(by, key, strict=True)))
         g.episodes = len(acc)
         g.frames = sum(r.frames for r in acc)
@@ -59,6 +64,7 @@ def compute(rows: Sequence[EpisodeRow], by: Sequence[str] = ("task", "guided")) 
         g.partial = sum(1 for r in acc if r.partial)
         g.interrupted = sum(1 for r in rs if r.interrupted)
         g.recovered = sum(1 for r in rs if r.recovered)
+        g.fragments = sum(1 for r in rs if r.fragment and r.status != "rejected")
         g.lengths = [r.frames for r in acc]
         out.append(g)
     return out
@@ -74,11 +80,15 @@ def table(groups: Sequence[GroupStats], by: Sequence[str]) -> str:
     """A plain-text table in the layout of the paper's appendix."""
     head = [*(b.capitalize() if b != "guided" else "EgoGuide" for b in by), "# Episodes", "# Frames",
             "Frames/Ep", "Duration/Ep (s)", "Rejected", "Scenes", "Partial", "Pending"]
+    frag = any(g.fragments for g in groups)  # the column shows only when there is one
+    if frag:
+        head.append("Fragments")
     body = []
     for g in groups:
         body.append([*(_fmt_key(g.key[b], b) for b in by), f"{g.episodes:,}", f"{g.frames:,}",
                      f"{g.frames_per_episode:.2f}", f"{g.duration_per_episode_s:.2f}",
-                     str(g.rejected) if g.rejected else "--", str(g.scenes), str(g.partial), str(g.pending)])
+                     str(g.rejected) if g.rejected else "--", str(g.scenes), str(g.partial), str(g.pending),
+                     *([str(g.fragments)] if frag else [])])
     if len(groups) > 1:
         tot = GroupStats({})
         for g in groups:
@@ -87,11 +97,12 @@ def table(groups: Sequence[GroupStats], by: Sequence[str]) -> str:
             tot.rejected += g.rejected
             tot.partial += g.partial
             tot.pending += g.pending
+            tot.fragments += g.fragments
         dur = sum(g.duration_per_episode_s * g.episodes for g in groups)
         body.append(["total", *[""] * (len(by) - 1), f"{tot.episodes:,}", f"{tot.frames:,}",
                      f"{tot.frames / tot.episodes:.2f}" if tot.episodes else "0.00",
                      f"{dur / tot.episodes:.2f}" if tot.episodes else "0.00", str(tot.rejected) or "--", "",
-                     str(tot.partial), str(tot.pending)])
+                     str(tot.partial), str(tot.pending), *([str(tot.fragments)] if frag else [])])
     widths = [max(len(r[i]) for r in [head, *body]) for i in range(len(head))]
     nkey = len(by)
 
@@ -148,5 +159,3 @@ def length_plot(groups: Sequence[GroupStats], path: str | Path, by: Sequence[str
     return path
 
 
-def dataset_stats(store: Store, by: Sequence[str] = ("task", "guided"), **filters: Any) -> list[GroupStats]:
-    return compute(store.catalog.episodes(**filters), by)

@@ -66,6 +66,17 @@ MIGRATIONS: list[str] = [
     ALTER TABLE episodes ADD COLUMN memory_frames INTEGER NOT NULL DEFAULT 0;
     CREATE INDEX episodes_guided ON episodes(guided, task);
     """,
+    # 3: how the episode started: 'pressed' (the recorder saw recording go on), 'joined' (it came in
+    # on a recording already under way: a daemon restart, an edge back after the silence timeout or
+    # restarted, a recording cut at max_episode_s and going on), '' (catalogued before this column)
+    """
+    ALTER TABLE episodes ADD COLUMN start TEXT NOT NULL DEFAULT '';
+    """,
+    # 4: the hand-eye calibration the wrist pose was made with (JSON: sha256, created, path, T of
+    # handeye.json; '{}' or '' = none, the wrist pose is the Quest controller's; workstation/toolpoint.py)
+    """
+    ALTER TABLE episodes ADD COLUMN tool_calibration TEXT NOT NULL DEFAULT '';
+    """,
 ]
 SCHEMA_VERSION = len(MIGRATIONS)
 
@@ -105,6 +116,14 @@ class EpisodeRow:
     novelty_head: float | None = None
     novelty_pose: float | None = None
     memory_frames: int = 0
+    start: str = ""  # pressed | joined | "" (before schema 3)
+    tool_calibration: dict[str, Any] = field(default_factory=dict)  # {} = wrist pose is the controller's
+
+    @property
+    def fragment(self) -> bool:
+        """The recorder did not see this episode start: it holds the rest of a demonstration, not a
+        whole one (nor a deliberate partial one)."""
+        return self.start == "joined"
 
     @property
     def accepted(self) -> bool | None:
@@ -122,13 +141,20 @@ class EpisodeRow:
 
 
 _BOOL = {"partial", "guided", "interrupted", "recovered"}
-_JSON = {"reasons": list, "filter_config": dict}
+_JSON = {"reasons": list, "filter_config": dict, "tool_calibration": dict}
 _COLUMNS = [f for f in EpisodeRow.__dataclass_fields__]
+
+
+_DEFAULTS = {k: f.default for k, f in EpisodeRow.__dataclass_fields__.items()}
 
 
 def _row(r: sqlite3.Row) -> EpisodeRow:
     kw: dict[str, Any] = {}
+    have = set(r.keys())
     for k in _COLUMNS:
+        if k not in have:  # a column of a later schema, in an older catalog opened read-only
+            kw[k] = _DEFAULTS[k] if k not in _JSON else _JSON[k]()
+            continue
         v = r[k]
         if k in _BOOL:
             v = bool(v)
@@ -156,9 +182,12 @@ class Catalog:
             self.migrate()
         else:
             v = self.version
-            if v != SCHEMA_VERSION:
-                raise CatalogError(f"catalog {self.path} is at schema {v}, this code reads {SCHEMA_VERSION}; "
-                                   "open it read-write once to upgrade")
+            # An older catalog reads as is (its missing columns read as their defaults: every
+            # migration only adds columns with one), so a reader need not upgrade a store it
+            # may not write; a newer one is refused.
+            if v > SCHEMA_VERSION or v < 1:
+                raise CatalogError(f"catalog {self.path} is at schema {v}, this code reads 1..{SCHEMA_VERSION}"
+                                   + ("; upgrade egoguide to read it" if v > SCHEMA_VERSION else ""))
 
     @property
     def version(self) -> int:
@@ -235,7 +264,8 @@ class Catalog:
                  finalized: bool = True, order: str = "started_at") -> list[EpisodeRow]:
         """Episodes matching every given filter, oldest first. ``finalized`` (default) leaves out
         episodes still recording; ``accepted=True/False`` selects accepted/rejected ones."""
-        where, args = [], []
+        where: list[str] = []
+        args: list[str | int] = []
         for col, val in (("task", task), ("session", session), ("rig", rig), ("scene", scene),
                          ("status", status)):
             if val is not None:

@@ -174,6 +174,22 @@ class Store:
         free = self.refresh_free()
         return free >= int(self.config.min_free_mb * 1024 * 1024)
 
+    def housekeeping(self) -> bool:
+        """Re-check the disk (the daemon calls this about once a second; ``open_episode`` before it
+        refuses): re-create a released reserve when there is room for it, and clear ``disk_full``
+        once there is room again. Returns True when episodes may start.
+
+        ``disk_full`` is cleared only with the reserve in place (or none configured): the reserve is
+        what lets the next episode be finalised if the disk fills again. A refusal at start does not
+        release the reserve, so "the reserve exists" must not mean "nothing to do" (it did, and the
+        flag never cleared once space was freed)."""
+        have_reserve = self.ensure_reserve() or self.config.reserve_mb <= 0
+        if self.status.disk_full and have_reserve and self.has_room():
+            self.status.disk_full = False
+            log.info("disk space is back (%.0f MB free): recording can start again", self.status.free_bytes / 1e6)
+        self.refresh_free()
+        return not self.status.disk_full
+
     def mark_full(self, why: str) -> None:
         self.status.disk_full = True
         self.status.last_error = why
@@ -186,6 +202,8 @@ class Store:
         if self.readonly:
             raise PermissionError("store opened read-only")
         eid = meta["id"]
+        if self.status.disk_full:
+            self.housekeeping()  # space may be back since the flag was set
         if self.status.disk_full or not self.has_room():
             self.status.disk_full = True
             raise StoreFullError(errno.ENOSPC, f"not starting episode {eid}: only "
@@ -236,7 +254,9 @@ class Store:
             # Only the demonstrator's stop is a clean ending; a crash (recovered), silence, a full disk
             # or a shutdown all cut the episode short.
             end_reason=reason, interrupted=reason != "stopped" or bool(m.get("interrupted")),
-            recovered=bool(m.get("recovered")), note=str(end.get("note", m.get("recovery_note", ""))),
+            recovered=bool(m.get("recovered")),
+            note="; ".join(x for x in (str(m.get("start_detail", "")),
+                                       str(end.get("note", m.get("recovery_note", "")))) if x),
             ended_at=end.get("wall_time"), **_row_fields(m),
         )
         try:
@@ -401,7 +421,8 @@ def file_sha256(path: Path, chunk: int = 8 * 1024 * 1024) -> str:
             h.update(b)
 
 
-_META_COLUMNS = ("rig", "task", "session", "scene", "operator", "partial", "guided", "started_at")
+_META_COLUMNS = ("rig", "task", "session", "scene", "operator", "partial", "guided", "started_at", "start",
+                 "tool_calibration")
 
 
 def _row_fields(meta: dict[str, Any]) -> dict[str, Any]:

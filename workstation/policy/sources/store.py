@@ -8,6 +8,14 @@ is much smaller than the recorded image.
 By default only accepted episodes are used (the static filters' verdict); ``status`` picks others:
 ``accepted`` | ``pending`` | ``rejected`` | ``usable`` (accepted + pending) | ``all``. A folder spec can
 carry it: ``/data/store?status=usable&task=pick%20cube``.
+
+Fragments (episodes whose start the recorder did not see: ``EpisodeRow.fragment``, e.g. a daemon that
+restarted mid-demonstration) are left out whatever ``status`` says: they begin at an arbitrary point
+of a demonstration, not at a start the person chose, so they are neither whole demonstrations nor
+partial ones, and training on them teaches the policy to act from states it was never shown how to
+reach. ``fragments=1`` (``?fragments=1``) takes them in, flagged ``partial`` (they do start
+mid-task) and ``meta["fragment"]``. A deliberate partial demonstration (the headset's partial start)
+is a whole demonstration of the rest of the task and is used as usual.
 """
 
 from __future__ import annotations
@@ -30,10 +38,11 @@ def looks_like_store(root: Path) -> bool:
 
 class StoreSource:
     def __init__(self, root: str | Path, status: str = "accepted", task: str | None = None,
-                 max_open: int = 16, fps: float | None = None):
+                 max_open: int = 16, fps: float | None = None, fragments: bool = False):
         if status not in STATUSES:
             raise ValueError(f"status must be one of {', '.join(STATUSES)}")
         self.root, self.status, self.task = Path(root), status, task
+        self.fragments = bool(fragments)
         self.max_open, self.fps = max_open, fps
         self.target_size: int | None = None
         self._pid = -1
@@ -68,7 +77,7 @@ class StoreSource:
             rows = [r for r in cat.episodes(task=self.task) if r.status in ("accepted", "pending")]
         else:
             rows = cat.episodes(task=self.task)
-        return [r for r in rows if r.frames and r.frames > 0]
+        return [r for r in rows if r.frames and r.frames > 0 and (self.fragments or not r.fragment)]
 
     def episodes(self) -> list[EpisodeInfo]:
         out = []
@@ -80,13 +89,18 @@ class StoreSource:
                 fps = float(round((r.frames - 1) / ((r.last_t_ns - r.first_t_ns) / 1e9)))
             else:
                 fps = 20.0
-            out.append(EpisodeInfo(id=r.id, task=r.task, length=int(r.frames), fps=fps, partial=bool(r.partial),
-                                   meta={"session": r.session, "scene": r.scene, "guided": r.guided}))
+            out.append(EpisodeInfo(id=r.id, task=r.task, length=int(r.frames), fps=fps,
+                                   partial=bool(r.partial) or r.fragment,
+                                   meta={"session": r.session, "scene": r.scene, "guided": r.guided,
+                                         "fragment": r.fragment}))
         if not out:
-            n = len(self._s().catalog.episodes())
+            rows = self._s().catalog.episodes()
+            n, frag = len(rows), sum(1 for r in rows if r.fragment)
+            hint = (f" ({frag} of {n} are fragments, left out: add fragments=1 to use them)" if frag and not
+                    self.fragments else f" ({n} episodes in other states: try '{self.root}?status=usable')" if n
+                    else "")
             raise ValueError(f"the store at {self.root} has no {self.status} episodes"
-                             + (f" for task {self.task!r}" if self.task else "")
-                             + (f" ({n} episodes in other states: try '{self.root}?status=usable')" if n else ""))
+                             + (f" for task {self.task!r}" if self.task else "") + hint)
         return out
 
     def _episode(self, episode_id: str):
