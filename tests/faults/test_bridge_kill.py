@@ -41,7 +41,7 @@ class Bus:
     """What a sniffer on the bus sees: RobotState (verified with the key), RobotCommand as raw bytes."""
 
     def __init__(self, url: str, key: bytes) -> None:
-        self.states: list[tuple[float, RobotState]] = []
+        self.states: list[tuple[float, int, RobotState]] = []  # (seen at, the bridge's epoch, state)
         self.commands: list[tuple[float, bytes]] = []
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -67,11 +67,20 @@ class Bus:
             for r in self.t.drain(0.05):
                 if isinstance(r.msg, RobotState):
                     with self._lock:
-                        self.states.append((time.monotonic(), r.msg))
+                        self.states.append((time.monotonic(), r.env.epoch, r.msg))
 
     def states_since(self, t0: float) -> list[RobotState]:
         with self._lock:
-            return [s for t, s in self.states if t >= t0]
+            return [s for t, _, s in self.states if t >= t0]
+
+    def epochs(self) -> set[int]:
+        with self._lock:
+            return {e for _, e, _ in self.states}
+
+    def states_not_of(self, epochs: set[int]) -> list[RobotState]:
+        """What the restarted bridge published (a new process: a new envelope epoch)."""
+        with self._lock:
+            return [s for _, e, s in self.states if e not in epochs]
 
     def commands_between(self, t0: float, t1: float) -> list[bytes]:
         with self._lock:
@@ -137,42 +146,49 @@ def test_kill_9_of_the_bridge_mid_trajectory_while_the_runner_streams(tmp_path):
         # the runner drives the first bridge: mid-trajectory
         assert wait_until(lambda: sum(s.mode == "tracking" for s in bus.states_since(t_start)) >= 10, 60), \
             runner.tail()
-        time.sleep(0.5)
+        time.sleep(1.5)  # mid-trajectory: the runner sends a chunk every other tick
         first.send_signal(signal.SIGKILL)
         first.proc.wait(30)
         t_kill = time.monotonic()
+        time.sleep(0.3)  # what the sniffer had queued from the killed bridge
+        old = bus.epochs()
         before = bus.commands_between(t_start, t_kill)
         seq_before = max(s.last_seq for s in bus.states_since(t_start))
-        assert len(before) >= 5 and seq_before > 0
+        assert len(before) >= 3 and seq_before > 0, (len(before), seq_before)
         time.sleep(1.0)  # the gap: the runner streams into nothing
         assert runner.returncode is None, runner.tail()
 
         second = ServiceProcess(bridge_argv, tmp_path, "bridge2")  # systemd's Restart=
         second.wait_ready(60)
         procs.append(second)
-        t_back = time.monotonic()
         bus.replay(before[-20:])  # a replay of what was on the bus before the restart, valid tags and all
-        assert wait_until(lambda: any(s.mode == "tracking" for s in bus.states_since(t_back)), 60), \
+        assert wait_until(lambda: any(s.mode == "tracking" for s in bus.states_not_of(old)), 60), \
             (runner.tail(), second.tail())
         time.sleep(1.0)
         bus.replay(before[-20:])  # again, now that the runner's fresh commands are being applied
         # the new bridge's own count: every replayed command refused, whether by its deadline or seq
         status = tmp_path / "state" / "bridge-status.json"
 
+        n = len(before[-20:])
+
         def refused_all() -> bool:
             d = read_json(status)
             if d is None:
                 return False
-            ours = sum(d["counters"]["refused"].values())
-            return ours + d["transport"]["replayed"] >= 2 * len(before[-20:])
+            r = d["counters"]["refused"]
+            return r.get("stale", 0) + r.get("out_of_order", 0) >= n and d["transport"]["replayed"] >= n
 
+        # the first replay gets past the replay windows (a new process: nothing seen from that sender
+        # yet, or sequence numbers within the reordering window) and is refused by the deadline check
+        # (``stale``), or, if the runner's first fresh command came first, as ``out_of_order``; the
+        # second is refused by the transport's replay window (duplicates)
         assert wait_until(refused_all, 30), read_json(status)
         d = read_json(status)
+        print("restarted bridge refused:", d["counters"]["refused"], "transport replayed:", d["transport"]["replayed"])
         assert set(d["counters"]["refused"]) <= {"stale", "replayed", "out_of_order", "targets_in_past"}, d
-        assert d["counters"]["refused"].get("stale", 0) >= 1, d  # the first replay: deadlines long past
         assert d["faults"] == [] and d["mode"] in ("tracking", "holding"), d
 
-        after = bus.states_since(t_kill)
+        after = bus.states_not_of(old)
         assert after, "no RobotState from the restarted bridge"
         # safe start: idle, nothing applied, the arm still
         assert after[0].mode == "idle" and after[0].last_seq == 0, after[0]
@@ -184,7 +200,7 @@ def test_kill_9_of_the_bridge_mid_trajectory_while_the_runner_streams(tmp_path):
         applied = [s.last_seq for s in after if s.last_seq]
         assert applied and min(applied) > seq_before, (min(applied), seq_before)
         # and it follows the runner again: it tracks and the arm moves
-        assert wait_until(lambda: np.linalg.norm(np.array(bus.states_since(t_back)[-1].tcp_pose.position)
+        assert wait_until(lambda: np.linalg.norm(np.array(bus.states_not_of(old)[-1].tcp_pose.position)
                                                  - p_idle[0]) > 0.005, 30), "the arm did not follow the runner"
 
         # the runner kept running through it, counted the gap, and resumed
@@ -193,6 +209,7 @@ def test_kill_9_of_the_bridge_mid_trajectory_while_the_runner_streams(tmp_path):
         drainer.join(5)
         assert runner.stop(timeout=30) == 0, runner.tail()
         stats = json.loads(runner.proc.stdout.read().strip().splitlines()[-1])
+        print("runner:", stats)
         assert sum(stats["refused"].values()) > 0, stats  # the gap, counted
         assert stats["commands"] > len(before), stats  # and it resumed sending
         assert second.stop() == 0, second.tail()

@@ -257,7 +257,7 @@ class Store:
             recovered=bool(m.get("recovered")),
             note="; ".join(x for x in (str(m.get("start_detail", "")),
                                        str(end.get("note", m.get("recovery_note", "")))) if x),
-            ended_at=end.get("wall_time"), **_row_fields(m),
+            ended_at=_ended_at(m, end), **_row_fields(m),
         )
         try:
             self.catalog.upsert(m["id"], **fields)
@@ -419,6 +419,17 @@ def file_sha256(path: Path, chunk: int = 8 * 1024 * 1024) -> str:
             if not b:
                 return h.hexdigest()
             h.update(b)
+
+
+def _ended_at(m: dict[str, Any], end: dict[str, Any]) -> float | None:
+    """When the episode ended, as wall time: its start plus its duration on the edge's monotonic
+    clock, so a wall-clock step during the episode (NTP, a manual set) cannot make it end before it
+    starts or last an hour; the wall clock read at the stop stays in the episode's metadata."""
+    started, dur = m.get("started_at"), m.get("duration_s")
+    if isinstance(started, int | float) and isinstance(dur, int | float) and dur >= 0:
+        return float(started) + float(dur)
+    wall = end.get("wall_time")
+    return float(wall) if isinstance(wall, int | float) else None
 
 
 _META_COLUMNS = ("rig", "task", "session", "scene", "operator", "partial", "guided", "started_at", "start",
