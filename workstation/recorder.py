@@ -135,6 +135,7 @@ class Recorder:
         self._lock = threading.RLock()
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="finalise") if background else None
         self._futures: set[Future[Any]] = set()
+        self._kept: dict[str, str] = {}  # episode id -> rig: logs kept when their finalise failed
         # Blur/brightness metrics are computed while recording (a background thread, a bounded
         # queue), so the accept/reject after the stop comes quickly; anything left is done then.
         self._metrics = MetricsWorker() if background and self.filters.image_views \
@@ -332,7 +333,9 @@ class Recorder:
         return True
 
     def tick(self, now_ns: int | None = None, wall: float | None = None) -> None:
-        """Ends episodes of rigs silent for longer than ``silence_timeout_s``."""
+        """Ends episodes of rigs silent for longer than ``silence_timeout_s``; finalises the logs kept
+        when a finalise failed, once the store has room again."""
+        self._retry_kept()
         now = self.clock_ns() if now_ns is None else now_ns
         wall_s = self.wall() if wall is None else wall
         limit = int(self.config.silence_timeout_s * 1e9)
@@ -384,6 +387,8 @@ class Recorder:
             log.exception("episode %s could not be finalised (its log stays for recovery)", eid)
             w.abandon()
             self._emit(rig, "interrupted", eid, detail=f"finalise failed: {e}")
+            with self._lock:
+                self._kept[eid] = rig  # tick() finalises it once the store has room again
             self._to_idle(rig, eid)
             return
         self.stats.episodes_finalised += 1
@@ -395,6 +400,24 @@ class Recorder:
             live.closed = True
             live.values.clear()
         self._to_idle(rig, eid)
+
+    def _retry_kept(self) -> None:
+        with self._lock:
+            if not self._kept or self.store.status.disk_full:
+                return
+            kept, self._kept = dict(self._kept), {}
+        for eid in kept:
+            try:
+                rep = self.store.recover_kept(eid)
+            except Exception as e:  # noqa: BLE001 - try again on a later tick
+                log.warning("episode %s: finalising the kept log failed again: %s", eid, e)
+                rep = None
+            row = self.store.catalog.get(eid) if rep is not None and rep.kept else None
+            if rep is None:
+                with self._lock:
+                    self._kept.setdefault(eid, kept[eid])
+            elif row is not None:
+                self.decide(row, event_first="recovered")
 
     def _to_idle(self, rig: str, eid: str) -> None:
         with self._lock:

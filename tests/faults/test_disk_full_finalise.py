@@ -13,8 +13,8 @@ What a user relies on:
   marked ``disk_full``; once space is back the daemon records again, and the episode is recovered at
   the next start (``end_reason = recovered``, every frame, verified, filtered, the person sees
   ``recovered``).
-- Expected and not done today (xfail): a running daemon does not finalise the kept log once space is
-  back; its catalog row stays ``recording`` until the daemon restarts."""
+- A running daemon does not wait for a restart: once space is back its recorder finalises the kept
+  log on the next tick (the person sees ``recovered``, then the decision)."""
 
 from __future__ import annotations
 
@@ -58,9 +58,6 @@ def test_disk_full_at_finalise_without_room_keeps_the_log_for_recovery(tmp_path)
     assert res["kept_log"] and res["served_after"] and res["recovered_frames"] == res["frames"]
 
 
-@pytest.mark.xfail(strict=True, reason="defect: an episode whose finalise failed for lack of space stays "
-                   "'recording' in the catalog (its log abandoned in recording/) until the daemon restarts; "
-                   "housekeeping clears disk_full once space is back but never finalises the kept log")
 def test_disk_full_at_finalise_the_kept_log_is_finalised_once_space_is_back(tmp_path):
     res = run_in_tmpfs(tmp_path, "no_room_finalised_without_restart")
     assert res["finalised_without_restart"]
@@ -214,10 +211,13 @@ def no_room_recovered(mnt: Path) -> dict:
 
 def no_room_finalised_without_restart(mnt: Path) -> dict:
     store, rig, eid, frames, log_path = _no_room(mnt)
-    for _ in range(3):  # the daemon's once-a-second housekeeping, with space back
+    for _ in range(3):  # the daemon's once-a-second housekeeping and recorder tick, with space back
         store.housekeeping()
+        rig.rec.tick()
     row = store.catalog.get(eid)
     done = row is not None and row.status != "recording" and row.frames == frames and not log_path.exists()
+    # what the person sees: the episode comes back as recovered, and is decided
+    done = done and "recovered" in rig.kinds() and row.status in ("accepted", "rejected") and row.recovered
     rig.rec.close()
     store.close()
     return {"finalised_without_restart": done, "status": row.status if row else None}

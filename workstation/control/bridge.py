@@ -421,11 +421,11 @@ class RobotBridge:
         log.error("robot-bridge: robot error: %s", text)
         self._latch(text[:120])
         self.traj = None
-        self.mode = "fault"
-        try:
+        try:  # stop first: whoever sees "fault" (state, status, a test) sees an arm already told to stop
             self.robot.stop()
         except RobotError as e:
             log.error("robot-bridge: stop after the error failed too: %s", e)
+        self.mode = "fault"
 
     def _reset(self, now: int) -> None:
         try:

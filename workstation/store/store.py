@@ -244,6 +244,33 @@ class Store:
             fin = w.finalize(end, dest, extra_meta)
         return self._index(fin, extra_meta or {})
 
+    def recover_kept(self, episode_id: str) -> RecoveryReport | None:
+        """Finalise one log the recorder kept when its finalise failed (the disk was full), now, as a
+        restart would: the running daemon need not restart once space is back. None while it cannot
+        be done yet (the log is missing, or writing failed again)."""
+        p = self.recording_dir / f"{episode_id}{LOG_SUFFIX}"
+        return self._recover_log(p) if p.exists() else None
+
+    def _recover_log(self, p: Path) -> RecoveryReport | None:
+        eid = p.stem
+        dest = self.episode_path(eid)
+        try:
+            rec = recover_log(p, dest)
+        except OSError as e:
+            log.error("cannot recover %s: %s", p, e)
+            return None
+        meta = rec.meta
+        if rec.path is None:
+            p.unlink(missing_ok=True)
+            fsync_dir(self.recording_dir)
+            self.catalog.delete(eid)
+            log.warning("episode %s: log held no frame, removed (%s)", eid, rec.note)
+            return RecoveryReport(eid, 0, rec.note, rec.clean, False)
+        fin = Finalized(rec.path, rec.frames, rec.bytes, rec.sha256, meta, meta.get("counts", {}))
+        self._index(fin, {})
+        log.warning("episode %s recovered: %s", eid, rec.note)
+        return RecoveryReport(eid, rec.frames, rec.note, rec.clean, True)
+
     def _index(self, fin: Finalized, extra: dict[str, Any]) -> EpisodeRow:
         m = fin.meta
         end = m.get("end", {})
@@ -356,25 +383,9 @@ class Store:
         not know (a crash between the rename and the catalog write)."""
         reports = []
         for p in sorted(self.recording_dir.glob(f"*{LOG_SUFFIX}")):
-            eid = p.stem
-            dest = self.episode_path(eid)
-            try:
-                rec = recover_log(p, dest)
-            except OSError as e:
-                log.error("cannot recover %s: %s", p, e)
-                continue
-            meta = rec.meta
-            if rec.path is None:
-                p.unlink(missing_ok=True)
-                fsync_dir(self.recording_dir)
-                self.catalog.delete(eid)
-                log.warning("episode %s: log held no frame, removed (%s)", eid, rec.note)
-                reports.append(RecoveryReport(eid, 0, rec.note, rec.clean, False))
-                continue
-            fin = Finalized(rec.path, rec.frames, rec.bytes, rec.sha256, meta, meta.get("counts", {}))
-            self._index(fin, {})
-            log.warning("episode %s recovered after a crash: %s", eid, rec.note)
-            reports.append(RecoveryReport(eid, rec.frames, rec.note, rec.clean, True))
+            rep = self._recover_log(p)
+            if rep is not None:
+                reports.append(rep)
         for p in sorted(self.episodes_dir.glob(f"*{EPISODE_SUFFIX}")):
             known = self.catalog.get(p.stem)
             if known is not None and known.status != "recording":
