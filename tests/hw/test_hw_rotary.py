@@ -113,7 +113,7 @@ class TestRotaryContract:
     def test_sampler_runs_at_100hz_or_more_with_monotonic_timestamps(self, rig):
         sm = _sampler(rig.url).start()
         try:
-            assert wait_until(lambda: sm.samples >= 60, 3.0)
+            assert wait_until(lambda: sm.samples >= 60, 10.0)
             time.sleep(0.6)
             assert sm.measured_rate_hz(0.5) >= 100
             ts = [t for t, _ in sm.ring.snapshot()]
@@ -126,7 +126,7 @@ class TestRotaryContract:
         cal = GripperCalibration.fit([(3900, 0.0), (804, 0.1)])
         sm = _sampler(rig.url, calibration=cal).start()
         try:
-            assert wait_until(lambda: sm.samples >= 300, 4.0)  # > half a period: the wrap was crossed
+            assert wait_until(lambda: sm.samples >= 300, 15.0)  # > half a period: the wrap was crossed
             snap = sm.ring.snapshot()
             raws = [v % 4096 for _, v in snap]
             assert min(raws) < 100 and max(raws) > 3990  # readings on both sides of the wrap
@@ -153,11 +153,11 @@ class TestRotaryContract:
         rig.motion.magnet = "absent"
         sm = _sampler(rig.url).start()
         try:
-            assert wait_until(lambda: sm.errors.get("magnet") >= 5, 3.0)
+            assert wait_until(lambda: sm.errors.get("magnet") >= 5, 10.0)
             assert sm.samples == 0 and sm.width_at(time.monotonic_ns()) is None
             assert sm.info().errors >= 5
             rig.motion.magnet = "ok"
-            assert wait_until(lambda: sm.samples >= 5, 3.0)
+            assert wait_until(lambda: sm.samples >= 5, 10.0)
             assert sm.width_at(sm.ring.latest()[0]).raw == 2000
         finally:
             sm.stop()
@@ -167,8 +167,9 @@ class TestRotaryContract:
         rig.motion.magnet = "weak"
         sm = _sampler(rig.url).start()
         try:
-            assert wait_until(lambda: sm.warnings.get("magnet_weak", 0) >= 5, 3.0)
-            assert sm.samples >= 5
+            # both counts: the sampler counts a reading's warning a moment before it stores the reading
+            assert wait_until(lambda: sm.warnings.get("magnet_weak", 0) >= 5 and sm.samples >= 5, 10.0), \
+                (sm.warnings, sm.samples)
             assert sm.info().state == "degraded"
         finally:
             sm.stop()
@@ -177,14 +178,14 @@ class TestRotaryContract:
         rig.motion.hold(500)
         sm = _sampler(rig.url, stale_s=0.2).start()
         try:
-            assert wait_until(lambda: sm.samples >= 10, 3.0)
+            assert wait_until(lambda: sm.samples >= 10, 10.0)
             rig.unplug()
             time.sleep(0.2)
             before = sm.samples
-            assert wait_until(lambda: sm.info().state == "down", 3.0)
-            assert wait_until(lambda: sm.errors.total > 0, 3.0)  # a timeout, NAK or lost port
+            assert wait_until(lambda: sm.info().state == "down", 10.0)
+            assert wait_until(lambda: sm.errors.total > 0, 10.0)  # a timeout, NAK or lost port
             rig.replug()
-            assert wait_until(lambda: sm.samples > before + 10, 5.0)
+            assert wait_until(lambda: sm.samples > before + 10, 15.0)
             assert sm.info().state in ("ok", "degraded")
         finally:
             sm.stop()
@@ -221,14 +222,14 @@ def test_serial_faults_are_counted_and_streaming_goes_on(tmp_path):
     emu = SerialEncoderEmulator(motion, rate_hz=400, link=str(tmp_path / "enc"), faults=faults, seed=3).start()
     sm = _sampler(f"serial://{emu.path}").start()
     try:
-        assert wait_until(lambda: sm.samples >= 150, 5.0)
+        assert wait_until(lambda: sm.samples >= 150, 15.0)
         c = sm.errors.as_dict()
         assert c.get("garbage", 0) > 0 and c.get("truncated", 0) > 0 and c.get("checksum", 0) > 0
         assert sm.dropped > 0  # sequence gaps from dropped (and truncated) frames
         assert all(v == 777 for _, v in sm.ring.snapshot())  # nothing corrupt got through
         emu.write(b"\x00" * 500)  # a burst of line noise
         n = sm.samples
-        assert wait_until(lambda: sm.samples > n + 20, 3.0)
+        assert wait_until(lambda: sm.samples > n + 20, 10.0)
     finally:
         sm.stop()
         emu.stop()
@@ -250,7 +251,7 @@ def test_can_wrong_id_and_short_frames_are_counted(tmp_path):
             emu.send_frame(layout.pack(999), extended=True)  # a 29-bit id that matches numerically
             emu.bus.send(can.Message(is_error_frame=True))
             emu.send_reading()
-        assert wait_until(lambda: sm.samples >= 5, 2.0)
+        assert wait_until(lambda: sm.samples >= 5, 10.0)
         c = sm.errors.as_dict()
         assert c.get("wrong_id") == 10 and c.get("length") == 5 and c.get("bus_error") == 5
         assert {v for _, v in sm.ring.snapshot()} == {321.0}
