@@ -126,7 +126,7 @@ def test_headset_clock_step_mid_episode(rig):
 
 
 def test_headset_silent_mid_episode_then_back(rig):
-    """The headset goes silent for 2 s while the person records (Wi-Fi gone, headset taken off), then
+    """The headset goes silent for over 3 s while the person records (Wi-Fi gone, headset taken off), then
     comes back still recording. The edge holds the recording state for ``merge.state_hold_s``, then
     sends frames without it (HEADSET_UNSYNCED, no poses).
 
@@ -140,7 +140,9 @@ def test_headset_silent_mid_episode_then_back(rig):
     rig.emu.silent = True
     try:
         assert wait_until(lambda: rig.dash_devices().get("headset") == "down", 30), rig.dash_devices()
-        settle(1.0)
+        # longer than the edge's hold of the recording state (merge.state_hold_s = 2 s, counted from the
+        # last paired frame, which a loaded machine merges late): a shorter silence is, rightly, no gap
+        settle(3.0)
     finally:
         rig.emu.silent = False
     assert wait_until(lambda: rig.dash_devices().get("headset") == "ok", 30), rig.dash_devices()
