@@ -58,22 +58,31 @@ def save_latency(path: str | os.PathLike[str], cal: LatencyCalibration) -> Path:
     return p
 
 
-def load_latency(path: str | os.PathLike[str]) -> LatencyCalibration:
-    p = Path(path)
+def read_format_file(p: Path, fmt: str, version: int) -> tuple[dict[str, Any], bytes]:
+    """A small calibration JSON file (``{"format": fmt, "version": version, ...}``), size-limited, and
+    its bytes. FileNotFoundError passes through (a missing file can mean "none"); anything else
+    unusable is a CalibrationError naming the file."""
     try:
         if p.stat().st_size > MAX_FILE_BYTES:
             raise CalibrationError(f"{p}: larger than {MAX_FILE_BYTES} bytes")
-        d = json.loads(p.read_text(encoding="utf-8"))
+        raw = p.read_bytes()
+        d = json.loads(raw.decode("utf-8"))
     except FileNotFoundError:
         raise
     except OSError as e:
         raise CalibrationError(f"{p}: cannot read: {e.strerror or e}") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise CalibrationError(f"{p}: not valid JSON: {e}") from None
-    if not isinstance(d, dict) or d.get("format") != LATENCY_FORMAT:
-        raise CalibrationError(f"{p}: format must be {LATENCY_FORMAT!r}")
-    if d.get("version") != LATENCY_VERSION:
-        raise CalibrationError(f"{p}: version {d.get('version')!r:.20} is not {LATENCY_VERSION}")
+    if not isinstance(d, dict) or d.get("format") != fmt:
+        raise CalibrationError(f"{p}: format must be {fmt!r}")
+    if d.get("version") != version:
+        raise CalibrationError(f"{p}: version {d.get('version')!r:.20} is not {version}")
+    return d, raw
+
+
+def load_latency(path: str | os.PathLike[str]) -> LatencyCalibration:
+    p = Path(path)
+    d, _ = read_format_file(p, LATENCY_FORMAT, LATENCY_VERSION)
     v = d.get("camera_delay_ms")
     if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or abs(v) > MAX_DELAY_MS:
         raise CalibrationError(f"{p}: camera_delay_ms must be a number within ±{MAX_DELAY_MS:g} ms")

@@ -25,8 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from egoguide.common.camera_model import MAX_FILE_BYTES, CalibrationError
+from egoguide.common.camera_model import CalibrationError
 from egoguide.common.geometry import pose_inv
+from egoguide.common.latency_file import read_format_file  # the shared small-JSON-file reader
 
 TRANSFORM_FORMAT = "egoguide-transform"
 TRANSFORM_VERSION = 1
@@ -69,18 +70,9 @@ def load_transform(path: str | os.PathLike[str], parent: str | None = None, chil
     inverse is accepted too and inverted)."""
     p = Path(path)
     try:
-        if p.stat().st_size > MAX_FILE_BYTES:
-            raise CalibrationError(f"{p}: larger than {MAX_FILE_BYTES} bytes")
-        raw = p.read_bytes()
-        d = json.loads(raw.decode("utf-8"))
-    except OSError as e:
+        d, raw = read_format_file(p, TRANSFORM_FORMAT, TRANSFORM_VERSION)
+    except FileNotFoundError as e:  # a named transform must exist
         raise CalibrationError(f"{p}: cannot read: {e.strerror or e}") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CalibrationError(f"{p}: not valid JSON: {e}") from None
-    if not isinstance(d, dict) or d.get("format") != TRANSFORM_FORMAT:
-        raise CalibrationError(f"{p}: format must be {TRANSFORM_FORMAT!r}")
-    if d.get("version") != TRANSFORM_VERSION:
-        raise CalibrationError(f"{p}: version {d.get('version')!r:.20} is not {TRANSFORM_VERSION}")
     T = d.get("T")
     if not (isinstance(T, list) and len(T) == 4 and all(isinstance(r, list) and len(r) == 4 for r in T)):
         raise CalibrationError(f"{p}: T must be a 4×4 list of lists")
